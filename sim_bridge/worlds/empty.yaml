@@ -1,0 +1,4 @@
+# Free flight: no obstacles (false-contact check).
+name: empty
+start: [0.0, 0.0, 0.0]
+obstacles: []

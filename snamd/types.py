@@ -1,0 +1,95 @@
+"""Plain data passed into and out of the core. Frames and units are in the names.
+
+World frame: right-handed, z up (ENU-like), metres; yaw counter-clockwise from +x, radians.
+Body frame: x forward, y left, z up.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class State(enum.IntEnum):
+    """SNAM states. 1-3 are the thesis' Gamma values; the rest are ours."""
+
+    IDLE = 0           # not flying / not yet started
+    EXPLORATION = 1
+    TACTILE_TURNING = 2
+    TACTILE_TRAVERSAL = 3
+    RECOVER = 4
+    DONE = 5           # holding position, mission over (see EndReason)
+
+
+class EndReason(enum.Enum):
+    LOOP_CLOSED = "loop_closed"
+    MAX_TIME = "max_time"
+    STUCK_GAVE_UP = "stuck_gave_up"
+    FAULT = "fault"
+    STOPPED = "stopped"     # the caller ended it (pilot, signal, end of recording)
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """Vehicle state as the autopilot reports it, already in the core's ENU/FLU frames.
+
+    ``q_wb`` is the attitude quaternion (w, x, y, z) rotating body FLU vectors into world
+    ENU. ``yaw_rate_rad_s`` is the body z rate (counter-clockwise positive).
+    """
+
+    t_s: float
+    pos_enu_m: tuple[float, float, float]
+    vel_enu_m_s: tuple[float, float, float]
+    q_wb: tuple[float, float, float, float]
+    yaw_rate_rad_s: float
+
+    def is_finite(self) -> bool:
+        vals = (*self.pos_enu_m, *self.vel_enu_m_s, *self.q_wb, self.yaw_rate_rad_s, self.t_s)
+        return all(math.isfinite(v) for v in vals)
+
+
+@dataclass(frozen=True)
+class ArmAngles:
+    """Arm angles relative to the body (not yet minus neutral), radians, CCW positive.
+
+    An entry of None is a missing or stale sensor. ``t_s`` is when they were sampled.
+    """
+
+    t_s: float
+    angle_rad: tuple[float | None, ...]
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """Offboard position + yaw setpoint in the world frame; yaw in [0, 2*pi)."""
+
+    pos_enu_m: tuple[float, float, float]
+    yaw_rad: float
+
+
+@dataclass(frozen=True)
+class WrenchEstimate:
+    """External planar force on the vehicle (what the obstacle does to it)."""
+
+    f_body_n: tuple[float, float]          # as estimated, body frame
+    f_world_n: tuple[float, float]
+    cov_body_n2: tuple[float, float, float, float]   # row-major 2x2
+    f_filtered_body_n: tuple[float, float]  # what the state machine sees
+    source: str                            # "fused", "odometry", "arms"
+    arms_ok: int                           # arms that contributed
+
+
+@dataclass
+class StepOutput:
+    setpoint: Setpoint | None
+    state: State
+    new_map_points: np.ndarray                      # (N, 3) world frame, metres
+    wrench: WrenchEstimate
+    events: list[str] = field(default_factory=list)
+    end_reason: EndReason | None = None
+    contact_normal_body: tuple[float, float] | None = None  # C_n as a unit vector
+    move_dir_body: tuple[float, float] | None = None        # lambda as a unit vector
+    yaw_rate_filtered_rad_s: float = 0.0
