@@ -96,6 +96,9 @@ class ThresholdsConfig:
     f_map_stop_n: float = num(0.195, 0.0, 50.0, "mapping stops when both components below")
     f_release_n: float = num(0.4, 0.0, 50.0, "contact lost below (hysteresis)")
     turn_max_deg: float = num(180.0, 5.0, 360.0, "Tactile Turning gives up after")
+    turn_min_deg: float = num(25.0, 0.0, 180.0, "rounding a corner ends in contact only after")
+    contact_settle_s: float = num(1.0, 0.0, 10.0, "a loss of contact this soon is a bounce")
+    contact_lost_s: float = num(0.1, 0.0, 5.0, "force below f_release this long = wall ended")
 
 
 @dataclass(frozen=True)
@@ -116,7 +119,9 @@ class WrenchConfig:
     gravity_m_s2: float = num(9.80665, 9.0, 10.5)
     accel_lowpass_hz: float = num(8.0, 0.1, 50.0, "on the differentiated velocity")
     odom_sigma_n: float = num(0.35, 1e-3, 20.0, "odometry residual noise, per axis")
-    arm_sigma_n: float = num(0.08, 1e-4, 20.0, "arm-spring force noise, per axis")
+    arm_sigma_n: float = num(0.08, 1e-4, 20.0, "arm-spring force noise along its direction")
+    arm_perp_sigma_n: float = num(0.8, 1e-4, 20.0, "arm-spring force across its direction")
+    direction_min_n: float = num(0.6, 0.0, 20.0, "fused force that defines the contact direction")
     process_sigma_n_s: float = num(20.0, 1e-3, 1000.0, "random-walk rate of the force")
     arm_deadband_deg: float = num(1.0, 0.0, 10.0, "bend below this is no contact")
     arm_timeout_s: float = num(0.2, 0.01, 5.0, "arm sample older than this is stale")
@@ -132,6 +137,10 @@ class ControlConfig:
     contact_adm_d: float = num(24.5, 0.0, 1000.0, "eq 3.9 D")
     contact_adm_k: float = num(24.5, 0.0, 1000.0, "eq 3.9 K")
     contact_adm_max_m: float = num(0.1, 0.0, 1.0, "clamp of the admittance offset")
+    advance: str = choice("carrot", ("carrot", "frontier"),
+                          "frontier = thesis: setpoint d_step ahead; carrot = moves at a speed")
+    turning_mode: str = choice("round", ("round", "hold"),
+                               "hold = thesis: hold position and yaw; round = pivot on the wall")
     explore_speed_m_s: float = num(0.2, 0.01, 3.0, "setpoint advance rate while exploring")
     traverse_speed_m_s: float = num(0.12, 0.01, 3.0, "setpoint advance rate along lambda")
     control_rate_hz: float = num(50.0, 1.0, 500.0)
@@ -180,8 +189,9 @@ PROFILES: dict[str, dict[str, Any]] = {
     "snamd": {},
     "thesis": {
         "filters": {"wrench_filter": "moving_average"},
-        "wrench": {"source": "fused"},
+        "wrench": {"source": "odometry"},
         "thresholds": {"f_release_n": 1.5, "turn_max_deg": 180.0},
+        "control": {"advance": "frontier", "turning_mode": "hold"},
         "mission": {"recover_enabled": False, "loop_closure_enabled": False},
         "mapping": {"mapper": "block"},
     },

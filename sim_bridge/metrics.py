@@ -1,0 +1,524 @@
+"""Ground-truth map metrics for simulated flights.
+
+The core never sees ground truth; these functions compare the map it produced with the
+true obstacle surfaces of a :class:`~sim_bridge.worlds.World` after the flight.
+
+* :func:`min_area_rectangle` - the minimum-area enclosing rectangle of a point set (convex
+  hull by monotone chain, then rotating calipers over the hull's edge directions).
+* :func:`compute_map_metrics` - precision, point-to-surface error, outline coverage (total,
+  per edge/panel and per obstacle), per-box dimensions and the thesis' area accuracy, and
+  storage rate.
+* :func:`compute_mission_metrics` - the above plus the mission facts, JSON-ready.
+* :func:`format_summary_table` - a fixed-width text table for the terminal.
+
+Everything is in metres, seconds and bytes. Only x and y of the map points are used (the
+worlds are 2-D extrusions).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from sim_bridge.worlds import Polygon, Wall, World, obstacle_surface_distance_m
+
+OUTLINE_SPACING_M = 0.01        # outline samples for coverage: 1 cm apart
+BOX_ASSIGN_RADIUS_M = 0.15      # a map point belongs to a box if that is its nearest
+#                                 obstacle and it is at most this far from the box surface
+BOX_MIN_POINTS = 10             # fewer assigned points than this: no box dimensions
+_CHUNK = 1 << 17                # points per chunk for the distance computations
+_HULL_FILTER_DIRECTIONS = 32    # Akl-Toussaint pre-filter directions
+_RECT_COS_TOL = 1e-3            # |cos| of a corner angle below this counts as a right angle
+
+
+# ------------------------------------------------------------------ convex hull & MAR
+
+
+def _cross(o: Sequence[float], a: Sequence[float], b: Sequence[float]) -> float:
+    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+
+def _monotone_chain(pts: np.ndarray) -> np.ndarray:
+    """Andrew's monotone chain on (N, 2) points; strictly convex hull, counter-clockwise.
+
+    Collinear points on hull edges are dropped. Returns fewer than 3 rows for degenerate
+    input (all points equal or collinear).
+    """
+    order = np.lexsort((pts[:, 1], pts[:, 0]))
+    p = pts[order]
+    if len(p) > 1:   # drop exact duplicates (consecutive after the sort)
+        keep = np.ones(len(p), bool)
+        keep[1:] = np.any(p[1:] != p[:-1], axis=1)
+        p = p[keep]
+    if len(p) < 3:
+        return p
+    plist = p.tolist()
+    lower: list[list[float]] = []
+    for q in plist:
+        while len(lower) >= 2 and _cross(lower[-2], lower[-1], q) <= 0:
+            lower.pop()
+        lower.append(q)
+    upper: list[list[float]] = []
+    for q in reversed(plist):
+        while len(upper) >= 2 and _cross(upper[-2], upper[-1], q) <= 0:
+            upper.pop()
+        upper.append(q)
+    hull = lower[:-1] + upper[:-1]
+    return np.asarray(hull, float).reshape(-1, 2)
+
+
+def _akl_toussaint_filter(pts: np.ndarray, n_dirs: int = _HULL_FILTER_DIRECTIONS) -> np.ndarray:
+    """Drop points that cannot be hull vertices (inside or on a polygon of extreme points).
+
+    The extreme points in K directions are hull vertices and, taken in direction order,
+    form a convex polygon inside the hull; anything inside it or on its boundary (other
+    than its own vertices) is not a strict hull vertex. Exact, and vectorised, so the
+    Python monotone chain only sees the few survivors.
+    """
+    if len(pts) <= 4 * n_dirs:
+        return pts
+    ang = np.linspace(0.0, 2 * math.pi, n_dirs, endpoint=False)
+    dirs = np.stack([np.cos(ang), np.sin(ang)], 1)
+    pts_t = np.ascontiguousarray(pts.T)                       # (2, N): fast row reductions
+    idx = np.argmax(dirs @ pts_t, axis=1)
+    # unique, in direction order (counter-clockwise)
+    uniq: list[int] = []
+    for i in idx.tolist():
+        if not uniq or not np.array_equal(pts[i], pts[uniq[-1]]):
+            uniq.append(i)
+    while len(uniq) > 1 and np.array_equal(pts[uniq[0]], pts[uniq[-1]]):
+        uniq.pop()
+    if len(uniq) < 3:
+        return pts
+    poly = pts[uniq]
+    # cross(b - a, p - a) >= 0 for every edge  <=>  normal_k . p >= normal_k . a_k
+    e = np.roll(poly, -1, axis=0) - poly
+    normals = np.stack([-e[:, 1], e[:, 0]], 1)
+    offsets = np.einsum("ij,ij->i", normals, poly)
+    inside = np.empty(len(pts), bool)
+    for s in range(0, len(pts), _CHUNK):
+        cr = normals @ pts_t[:, s:s + _CHUNK]
+        inside[s:s + _CHUNK] = np.all(cr >= offsets[:, None], axis=0)
+    return np.concatenate([poly, pts[~inside]], axis=0)
+
+
+def convex_hull(points_xy: Any) -> np.ndarray:
+    """Strict convex hull (M, 2) of the finite points, counter-clockwise."""
+    pts = np.asarray(points_xy, float)
+    pts = pts.reshape(-1, pts.shape[-1] if pts.ndim > 1 else 2)[:, :2]
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) < 3:
+        return _monotone_chain(pts) if len(pts) else pts
+    # a cheap coarse pass first, then a finer one on the survivors
+    return _monotone_chain(_akl_toussaint_filter(_akl_toussaint_filter(pts, 8)))
+
+
+def min_area_rectangle(points_xy: Any) -> tuple[np.ndarray, tuple[float, float], float]:
+    """Minimum-area enclosing rectangle of a 2-D point set.
+
+    ``points_xy`` is (N, 2) or (N, >=2) (extra columns such as z are ignored; non-finite
+    rows are dropped). Returns ``(center (2,), (long_m, short_m), angle_rad)`` where
+    ``angle_rad`` is the direction of the long side, in [-pi/2, pi/2). Fewer than 3 points
+    or collinear points (no area) return ``(zeros(2), (0.0, 0.0), 0.0)``.
+    """
+    zero = (np.zeros(2), (0.0, 0.0), 0.0)
+    hull = convex_hull(points_xy)
+    if len(hull) < 3:
+        return zero
+    edges = np.roll(hull, -1, axis=0) - hull
+    lengths = np.linalg.norm(edges, axis=1)
+    good = lengths > 0
+    u = edges[good] / lengths[good, None]            # candidate side directions
+    v = np.stack([-u[:, 1], u[:, 0]], 1)
+    best_area, best = math.inf, None
+    step = max(1, 4_000_000 // max(1, len(hull)))   # keep (hull x edges) matrices small
+    for s in range(0, len(u), step):
+        pu = hull @ u[s:s + step].T
+        pv = hull @ v[s:s + step].T
+        umin, umax = pu.min(0), pu.max(0)
+        vmin, vmax = pv.min(0), pv.max(0)
+        area = (umax - umin) * (vmax - vmin)
+        k = int(np.argmin(area))
+        if area[k] < best_area:
+            best_area = float(area[k])
+            best = (u[s + k], v[s + k], umin[k], umax[k], vmin[k], vmax[k])
+    if best is None or not best_area > 0:
+        return zero
+    bu, bv, umin, umax, vmin, vmax = best
+    center = bu * (umin + umax) / 2 + bv * (vmin + vmax) / 2
+    wu, wv = float(umax - umin), float(vmax - vmin)
+    long_dir = bu if wu >= wv else bv
+    angle = math.atan2(long_dir[1], long_dir[0])
+    angle = (angle + math.pi / 2) % math.pi - math.pi / 2
+    return np.asarray(center, float), (max(wu, wv), min(wu, wv)), float(angle)
+
+
+# ------------------------------------------------------------------ helpers
+
+
+def _obstacle_labels(world: World) -> list[str]:
+    return [ob.name or f"obstacle{k}" for k, ob in enumerate(world.obstacles)]
+
+
+def _rectangle_dims(ob: Polygon) -> tuple[float, float] | None:
+    """(long, short) of a 4-vertex polygon whose corners are right angles, else None."""
+    if len(ob.vertices_m) != 4:
+        return None
+    v = np.asarray(ob.vertices_m, float)
+    e = np.roll(v, -1, axis=0) - v
+    n = np.linalg.norm(e, axis=1)
+    if np.any(n <= 0):
+        return None
+    for i in range(4):
+        c = float(e[i] @ e[(i + 1) % 4]) / (n[i] * n[(i + 1) % 4])
+        if abs(c) > _RECT_COS_TOL:
+            return None
+    a, b = (n[0] + n[2]) / 2, (n[1] + n[3]) / 2
+    return float(max(a, b)), float(min(a, b))
+
+
+def _nearest_obstacle(world: World, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distance to the nearest true surface, index of that obstacle) for (N, 2) points.
+
+    Same distance as ``world.surface_distance_m`` but chunked and with the argmin kept.
+    Without obstacles the distance is +inf and the index -1.
+    """
+    dist = np.full(len(pts), np.inf)
+    near = np.full(len(pts), -1, np.int64)
+    for s in range(0, len(pts), _CHUNK):
+        chunk = pts[s:s + _CHUNK]
+        d_best = dist[s:s + _CHUNK]
+        i_best = near[s:s + _CHUNK]
+        for k, ob in enumerate(world.obstacles):
+            d = obstacle_surface_distance_m(ob, chunk)
+            better = d < d_best
+            d_best[better] = d[better]
+            i_best[better] = k
+    return dist, near
+
+
+def _covered_samples(samples: np.ndarray, tol_s: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """For each outline sample, is there a map point within its tolerance? (grid hash)
+
+    Points are hashed into square cells of the largest tolerance; each cell holding
+    samples is checked against the points in its 3 x 3 neighbourhood only.
+    """
+    covered = np.zeros(len(samples), bool)
+    if len(samples) == 0 or len(pts) == 0:
+        return covered
+    h = float(tol_s.max())
+    if not h > 0:
+        return covered
+    origin = np.minimum(samples.min(0), pts.min(0)) - 2 * h
+    pc = np.floor((pts - origin) / h).astype(np.int64)
+    sc = np.floor((samples - origin) / h).astype(np.int64)
+    ny = int(max(pc[:, 1].max(), sc[:, 1].max())) + 3
+    pkey = pc[:, 0] * ny + pc[:, 1]
+    skey = sc[:, 0] * ny + sc[:, 1]
+    porder = np.argsort(pkey, kind="stable")
+    pkey_sorted = pkey[porder]
+    pts_sorted = pts[porder]
+    sorder = np.argsort(skey, kind="stable")
+    cells, starts = np.unique(skey[sorder], return_index=True)
+    ends = np.append(starts[1:], len(sorder))
+    offs = np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
+    nb = cells[:, None] + offs[None, :]                      # (C, 9) neighbour keys
+    lo = np.searchsorted(pkey_sorted, nb, side="left")
+    hi = np.searchsorted(pkey_sorted, nb, side="right")
+    tol2 = tol_s ** 2
+    for c in range(len(cells)):
+        spans = [(a, b) for a, b in zip(lo[c], hi[c], strict=True) if b > a]
+        if not spans:
+            continue
+        sidx = sorder[starts[c]:ends[c]]
+        S = samples[sidx]
+        t2 = tol2[sidx]
+        hit = np.zeros(len(sidx), bool)
+        for a, b in spans:
+            for s in range(a, b, 65536):
+                P = pts_sorted[s:min(b, s + 65536)]
+                d2 = ((P[:, None, :] - S[None, :, :]) ** 2).sum(-1)
+                hit |= (d2 <= t2[None, :]).any(0)
+            if hit.all():
+                break
+        covered[sidx] = hit
+    return covered
+
+
+def _f(x: Any) -> float | None:
+    """A plain float, or None for NaN/inf/None."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Recursively convert numpy types, tuples, enums; NaN/inf become None."""
+    if isinstance(obj, Mapping):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, enum.Enum):
+        return to_jsonable(obj.value)
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return _f(obj)
+    if obj is None or isinstance(obj, str):
+        return obj
+    return str(obj)
+
+
+# ------------------------------------------------------------------ map metrics
+
+
+def compute_map_metrics(world: World | None, map_points_xyz: Any, *, tol_m: float = 0.05,
+                        flight_time_s: float | None, map_bytes: int | None) -> dict[str, Any]:
+    """Compare a map with the world's true surfaces. See the module docstring.
+
+    ``map_points_xyz`` is (N, 3) (or (N, 2)) in the world frame; non-finite rows are
+    dropped (counted in ``points_dropped``). ``world=None`` (a real flight) gives only the
+    truth-free entries (``points``, ``bytes_per_s``); the rest are None/empty.
+    Returned dict (plain Python types; fractions in [0, 1]; None where undefined):
+
+    ``points, points_dropped, tol_m, precision, mean_error_m, p95_error_m, max_error_m,
+    coverage, coverage_by_part {label: share}, boxes [..], map_bytes, flight_time_s,
+    bytes_per_s, mb_per_s``.
+    """
+    tol_m = float(tol_m)
+    raw = np.asarray(map_points_xyz, float)
+    if raw.size == 0:
+        raw = raw.reshape(0, 3)
+    raw = raw.reshape(-1, raw.shape[-1]) if raw.ndim > 1 else raw.reshape(-1, 3)
+    xy = raw[:, :2]
+    finite = np.all(np.isfinite(raw), axis=1)
+    pts = np.ascontiguousarray(xy[finite])
+    n = len(pts)
+
+    out: dict[str, Any] = {
+        "points": int(n),
+        "points_dropped": int(len(raw) - n),
+        "tol_m": tol_m,
+        "precision": None,
+        "mean_error_m": None,
+        "p95_error_m": None,
+        "max_error_m": None,
+        "coverage": None,
+        "coverage_by_part": {},
+        "boxes": [],
+    }
+    ft = _f(flight_time_s)
+    mb = None if map_bytes is None else int(map_bytes)
+    bps = mb / ft if (mb is not None and ft is not None and ft > 0) else None
+    out.update({"map_bytes": mb, "flight_time_s": ft, "bytes_per_s": _f(bps),
+                "mb_per_s": _f(bps / 1e6) if bps is not None else None})
+    if world is None:
+        return out
+
+    dist, near = _nearest_obstacle(world, pts)
+    if n:
+        out["precision"] = float(np.count_nonzero(dist <= tol_m) / n)
+        fin = dist[np.isfinite(dist)]
+        if len(fin):
+            out["mean_error_m"] = float(fin.mean())
+            out["p95_error_m"] = float(np.percentile(fin, 95))
+            out["max_error_m"] = float(fin.max())
+
+    # ---- coverage of the true outline (1 cm samples)
+    parts = world.outline_samples(OUTLINE_SPACING_M)
+    labels = _obstacle_labels(world)
+    part_obstacle: list[int] = []
+    for k, ob in enumerate(world.obstacles):
+        if isinstance(ob, Polygon):
+            cnt = len(ob.vertices_m)
+        elif isinstance(ob, Wall):
+            cnt = len(ob.points_m) - 1
+        else:
+            cnt = 1
+        part_obstacle += [k] * cnt
+    if len(part_obstacle) != len(parts):   # defensive: fall back to label prefixes
+        part_obstacle = [next((k for k, b in enumerate(labels)
+                               if lab == b or lab.startswith(b + ".")), -1)
+                         for lab, _ in parts]
+    if parts:
+        samples = np.concatenate([s for _, s in parts], axis=0)
+        part_of = np.concatenate([np.full(len(s), j) for j, (_, s) in enumerate(parts)])
+        tol_part = []
+        for k in part_obstacle:
+            ob = world.obstacles[k] if k >= 0 else None
+            tol_part.append(tol_m + (ob.thickness_m / 2 if isinstance(ob, Wall) else 0.0))
+        tol_s = np.asarray(tol_part, float)[part_of]
+        cand = pts[dist <= tol_s.max()] if n else pts
+        cov = _covered_samples(samples, tol_s, cand)
+        out["coverage"] = float(cov.mean())
+        by_part: dict[str, float] = {}
+        for j, (lab, _) in enumerate(parts):
+            m = part_of == j
+            by_part[lab] = float(cov[m].mean())
+        for k, base in enumerate(labels):
+            idx = [j for j, kk in enumerate(part_obstacle) if kk == k]
+            if idx and base not in by_part:
+                m = np.isin(part_of, idx)
+                by_part[base] = float(cov[m].mean())
+        out["coverage_by_part"] = by_part
+
+    # ---- boxes: rectangular polygons, dimensions from the points assigned to them
+    for k, ob in enumerate(world.obstacles):
+        if not isinstance(ob, Polygon):
+            continue
+        dims = _rectangle_dims(ob)
+        if dims is None:
+            continue
+        mine = pts[(near == k) & (dist <= BOX_ASSIGN_RADIUS_M)] if n else pts
+        true_area = ob.area_m2
+        v = np.asarray(ob.vertices_m, float)
+        e = v[1] - v[0] if np.linalg.norm(v[1] - v[0]) >= np.linalg.norm(v[2] - v[1]) \
+            else v[2] - v[1]
+        true_angle = (math.atan2(e[1], e[0]) + math.pi / 2) % math.pi - math.pi / 2
+        box: dict[str, Any] = {
+            "name": labels[k],
+            "points": int(len(mine)),
+            "true_dims_m": [dims[0], dims[1]],
+            "true_area_m2": float(true_area),
+            "true_center_m": [float(x) for x in v.mean(0)],
+            "true_angle_rad": float(true_angle),
+            "map_dims_m": None,
+            "map_area_m2": None,
+            "map_center_m": None,
+            "map_angle_rad": None,
+            "rel_error": None,
+            "area_accuracy": None,
+        }
+        if len(mine) >= BOX_MIN_POINTS:
+            c, (lm, sm), ang = min_area_rectangle(mine)
+            if lm > 0 and sm > 0:
+                a_map = lm * sm
+                box.update({
+                    "map_dims_m": [lm, sm],
+                    "map_area_m2": a_map,
+                    "map_center_m": [float(c[0]), float(c[1])],
+                    "map_angle_rad": ang,
+                    "rel_error": [(lm - dims[0]) / dims[0], (sm - dims[1]) / dims[1]],
+                    # the thesis' definition (ch. 4.5): 1 - |A_map - A_true| / A_true
+                    "area_accuracy": 1.0 - abs(a_map - true_area) / true_area,
+                })
+        out["boxes"].append(box)
+    return to_jsonable(out)
+
+
+# ------------------------------------------------------------------ mission metrics
+
+
+def compute_mission_metrics(world: World | None, map_points_xyz: Any, *,
+                            flight_time_s: float | None, map_bytes: int | None,
+                            contact_latency_s: float | None = None,
+                            loop_closed: bool | None = None,
+                            end_reason: Any = None,
+                            profile: str | None = None,
+                            seed: int | None = None,
+                            world_name: str | None = None,
+                            tol_m: float = 0.05,
+                            extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Map metrics plus the mission facts, as a JSON-serialisable dict.
+
+    ``contact_latency_s``: first true touch -> first Tactile Traversal (None: never).
+    ``end_reason``: an ``EndReason`` or its string. ``world_name`` defaults to
+    ``world.name``. ``extra`` is merged in at the top level (after sanitising).
+    Keys: ``world, profile, seed, end_reason, loop_closed, flight_time_s,
+    contact_latency_s, map`` (the :func:`compute_map_metrics` dict) and any ``extra``.
+    """
+    m = compute_map_metrics(world, map_points_xyz, tol_m=tol_m,
+                            flight_time_s=flight_time_s, map_bytes=map_bytes)
+    name = world_name if world_name is not None else (world.name if world else None)
+    out: dict[str, Any] = {
+        "world": name,
+        "profile": profile,
+        "seed": seed,
+        "end_reason": end_reason,
+        "loop_closed": None if loop_closed is None else bool(loop_closed),
+        "flight_time_s": flight_time_s,
+        "contact_latency_s": contact_latency_s,
+        "map": m,
+    }
+    if extra:
+        for k, v in extra.items():
+            out.setdefault(str(k), v)
+    return to_jsonable(out)
+
+
+# ------------------------------------------------------------------ text summary
+
+
+def _pct(x: Any, nd: int = 1) -> str:
+    return "-" if x is None else f"{100 * x:.{nd}f} %"
+
+
+def _num(x: Any, fmt: str, unit: str = "") -> str:
+    return "-" if x is None else f"{x:{fmt}}{unit}"
+
+
+def format_summary_table(metrics: Mapping[str, Any]) -> str:
+    """Fixed-width text table of a mission (or bare map) metrics dict."""
+    lines: list[str] = []
+    W = 24
+
+    def row(k: str, v: str) -> None:
+        lines.append(f"  {k:<{W}} {v}")
+
+    if "map" in metrics:
+        m = metrics["map"] or {}
+        lines.append("mission")
+        row("world", str(metrics.get("world") or "-"))
+        row("profile", str(metrics.get("profile") or "-"))
+        row("seed", "-" if metrics.get("seed") is None else str(metrics["seed"]))
+        row("end reason", str(metrics.get("end_reason") or "-"))
+        lc = metrics.get("loop_closed")
+        row("loop closed", "-" if lc is None else ("yes" if lc else "no"))
+        row("flight time", _num(metrics.get("flight_time_s"), ".1f", " s"))
+        row("contact latency", _num(metrics.get("contact_latency_s"), ".3f", " s"))
+    else:
+        m = metrics
+    tol = m.get("tol_m")
+    tol_s = "-" if tol is None else f"{100 * tol:g} cm"
+    lines.append("map")
+    pts = f"{m.get('points', 0):d}"
+    if m.get("points_dropped"):
+        pts += f"  ({m['points_dropped']} non-finite dropped)"
+    row("points", pts)
+    row(f"precision (<= {tol_s})", _pct(m.get("precision")))
+    errs = ["-" if m.get(k) is None else f"{1000 * m[k]:.1f}"
+            for k in ("mean_error_m", "p95_error_m", "max_error_m")]
+    row("error mean / p95 / max", " / ".join(errs) + " mm")
+    row("outline coverage", _pct(m.get("coverage")))
+    bps = m.get("bytes_per_s")
+    row("storage", "-" if bps is None else
+        f"{m.get('map_bytes')} B, {bps:.0f} B/s ({m.get('mb_per_s'):.4f} MB/s)")
+    boxes = m.get("boxes") or []
+    if boxes:
+        lines.append("boxes            true [m]        map [m]         err long/short   "
+                     "area acc")
+        for b in boxes:
+            t = b["true_dims_m"]
+            md = b.get("map_dims_m")
+            re = b.get("rel_error")
+            lines.append(
+                f"  {b['name']:<14} {t[0]:6.3f} x {t[1]:6.3f}  "
+                + (f"{md[0]:6.3f} x {md[1]:6.3f}  " if md else f"{'-':<17} ")
+                + (f"{100 * re[0]:+6.2f} / {100 * re[1]:+6.2f} %  " if re else f"{'-':<17} ")
+                + _pct(b.get("area_accuracy"), 2)
+                + f"   ({b['points']} pts)")
+    cbp = m.get("coverage_by_part") or {}
+    if cbp:
+        lines.append("coverage by part")
+        for lab, v in cbp.items():
+            row(lab, _pct(v))
+    return "\n".join(lines)

@@ -1,0 +1,133 @@
+"""The one entry point every caller uses: ``Core.step(t_s, odometry, arm_angles)``.
+
+Pure and deterministic: no clocks, files, sockets or threads; time is an argument, and the
+same sequence of inputs gives the same outputs bit for bit (replay relies on it). Called
+at the control rate (50 Hz) by the daemon, the lock-step simulator and replay alike.
+
+Per tick: wrench estimate (snamd/wrench.py) -> body frame (eq 3.3) -> wrench filter
+(eq 3.4 for the thesis profile) and yaw-rate low-pass (eq 3.6) -> state machine with its
+controllers (snamd/fsm.py) -> mapper while mapping is active -> setpoint out.
+
+Mapping is active while armed and the filtered force exceeds f_map, and stays active until
+both force components fall below f_map_stop (the lab's hysteresis). Non-finite odometry
+is a fault: the core holds the last setpoint, maps nothing and reports it once; when the
+odometry is finite again it carries on.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .config import SnamConfig
+from .filters import make_wrench_filter, make_yaw_rate_filter
+from .frames import rot_body_to_world, wrap_2pi, yaw_from_quat
+from .fsm import AXES, FsmInput, SnamFsm
+from .mapping import make_mapper
+from .types import ArmAngles, EndReason, Odometry, Setpoint, State, StepOutput, WrenchEstimate
+from .vehicle import VehicleGeometry
+
+_EMPTY = np.zeros((0, 3))
+
+
+class Core:
+    def __init__(self, cfg: SnamConfig):
+        from .wrench import WrenchEstimator  # local: keeps import order obvious
+
+        self.cfg = cfg
+        self.geom = VehicleGeometry(cfg.vehicle)
+        self.estimator = WrenchEstimator(cfg.vehicle, cfg.wrench)
+        self.wrench_filter = make_wrench_filter(cfg.filters)
+        self.yaw_rate_filter = make_yaw_rate_filter(cfg.filters)
+        self.fsm = SnamFsm(cfg)
+        self.mapper = make_mapper(self.geom, cfg.mapping)
+        self.t_last: float | None = None
+        self.z_hold: float | None = None
+        self.mapping_on = False
+        self.fault_active = False
+        self.last_setpoint: Setpoint | None = None
+        self.points_total = 0
+        self._zero_wrench = WrenchEstimate((0.0, 0.0), (0.0, 0.0), (0.0, 0.0, 0.0, 0.0),
+                                           (0.0, 0.0), self.estimator.source_label, 0)
+        self.last_wrench = self._zero_wrench
+
+    @property
+    def state(self) -> State:
+        return self.fsm.state
+
+    def stop(self, t_s: float, reason: EndReason = EndReason.STOPPED) -> list[str]:
+        """End the mission from outside (pilot, signal, end of recording): hold."""
+        return self.fsm.stop(t_s, reason)
+
+    def step(self, t_s: float, odom: Odometry, arms: ArmAngles | None = None,
+             armed: bool = True) -> StepOutput:
+        events: list[str] = []
+        if not odom.is_finite():
+            if not self.fault_active:
+                events.append("fault: non-finite odometry, holding the last setpoint")
+            self.fault_active = True
+            return StepOutput(self.last_setpoint, self.fsm.state, _EMPTY, self.last_wrench,
+                              events, self.fsm.end_reason)
+        if self.fault_active:
+            events.append("odometry finite again, resuming")
+            self.fault_active = False
+        dt = 1.0 / self.cfg.control.control_rate_hz if self.t_last is None \
+            else min(max(t_s - self.t_last, 1e-4), 0.5)
+        self.t_last = t_s
+        pos = np.asarray(odom.pos_enu_m, float)
+        if self.z_hold is None:
+            self.z_hold = float(pos[2])
+        yaw = yaw_from_quat(odom.q_wb)
+        rot = rot_body_to_world(yaw)
+
+        f_world, cov_w, arm_f = self.estimator.update(t_s, odom, arms)
+        f_body = rot.T @ f_world
+        cov_b = rot.T @ cov_w @ rot
+        f_filt = np.asarray(self.wrench_filter.update(f_body), float)
+        yaw_rate_f = float(np.asarray(self.yaw_rate_filter.update(odom.yaw_rate_rad_s)).ravel()[0])
+
+        out = self.fsm.step(FsmInput(t_s, dt, pos[:2], yaw, yaw_rate_f, f_filt))
+        events += out.events
+
+        # mapping hysteresis (lab code: on above f_map, off when both components < f_map_stop)
+        th = self.cfg.thresholds
+        f_mag = float(np.linalg.norm(f_filt))
+        was = self.mapping_on
+        if not armed or out.state == State.DONE:
+            self.mapping_on = False
+        elif f_mag > th.f_map_n:
+            self.mapping_on = True
+        elif np.all(np.abs(f_filt) < th.f_map_stop_n):
+            self.mapping_on = False
+        if self.mapping_on != was:
+            events.append("mapping on" if self.mapping_on else "mapping off")
+
+        new_pts = _EMPTY
+        contact_state = out.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
+        if self.mapping_on and contact_state:
+            cn = AXES[out.contact_normal] if out.contact_normal else None
+            pcn = AXES[out.prev_contact_normal] if out.prev_contact_normal else None
+            guard_f = arm_f.guard_f_body_n if arm_f is not None and arm_f.n_ok > 0 else None
+            bends = arm_f.bend_rad if arm_f is not None else None
+            new_pts = self.mapper.update(
+                pos_enu_m=pos, yaw_rad=yaw, f_body_n=f_filt, guard_f_body_n=guard_f,
+                bend_rad=bends, contact_normal_body=cn, corner=out.corner,
+                prev_contact_normal_body=pcn)
+            self.points_total += len(new_pts)
+
+        sp = Setpoint((float(out.setpoint_xy_m[0]), float(out.setpoint_xy_m[1]),
+                       float(self.z_hold)), wrap_2pi(out.yaw_sp_rad))
+        self.last_setpoint = sp
+        cn_vec = tuple(AXES[out.contact_normal]) if out.contact_normal else None
+        lam_vec = tuple(AXES[out.move_dir]) if out.move_dir else None
+        self.last_wrench = WrenchEstimate(
+            (float(f_body[0]), float(f_body[1])), (float(f_world[0]), float(f_world[1])),
+            tuple(float(v) for v in cov_b.ravel()), (float(f_filt[0]), float(f_filt[1])),
+            self.estimator.source_label, 0 if arm_f is None else arm_f.n_ok)
+        return StepOutput(sp, out.state, new_pts, self.last_wrench, events, out.end_reason,
+                          cn_vec, lam_vec, yaw_rate_f)
+
+
+def is_finite_setpoint(sp: Setpoint | None) -> bool:
+    return sp is not None and all(math.isfinite(v) for v in (*sp.pos_enu_m, sp.yaw_rad))

@@ -1,0 +1,426 @@
+"""The SNAM state machine: Exploration -> Tactile Turning -> Tactile Traversal (+ ours).
+
+Signs and frames, defined physically (the thesis is loose about them):
+
+* ``f`` is the force the obstacle exerts on the vehicle, body frame (x forward, y left).
+  A wall in front pushes back: ``f_x < 0``.
+* The contact normal ``C_n`` is the *body side the obstacle is on*, one of +X, -X, +Y, -Y
+  (eq 3.8). It is ``-sign(f)`` on the axis concerned: ``f_x < -f_0`` means ``C_n = +X``.
+* The move direction ``lambda`` keeps the wall on the vehicle's right (Algorithm 3's table):
+  +X -> +Y, -X -> -Y, +Y -> -X, -Y -> +X, i.e. ``lambda = C_n`` rotated +90 deg.
+  Consequently going round an outer corner is always a clockwise (negative) yaw.
+* Yaw setpoints come from the yaw admittance (eq 3.7): the vehicle is compliant in yaw and
+  conforms to the wall (two-point contact).
+
+Algorithms 1-3 as the ``thesis`` profile runs them (where the text and the pseudo-code
+disagree, the text and the lab's behaviour win, and it is said here):
+
+* Exploration (Alg. 1): setpoint d_step ahead along the exploration line, lateral offset
+  held; the yaw-rate test comes before the force test, as in the pseudo-code.
+* Tactile Turning (Alg. 2): position held, yaw setpoint ramped at psi_dot_c in the direction
+  of the yaw-rate spike (fixed at entry: re-testing ``psi_dot > psi_dot_0`` every tick as
+  the pseudo-code does would reverse the turn on the second tick, since the commanded
+  0.26 rad/s is below the 0.4 rad/s threshold). It ends above f_psi0 or after about
+  180 deg (the text; the lab's code stopped at about 80 deg).
+* Tactile Traversal (Alg. 3): C_n updated only from a force along the lambda axis (a new
+  wall ahead, i.e. a concave corner), lambda from the table, setpoint d_step along lambda
+  from the current position and the interaction controller (eq 3.9) along C_n holding
+  f_des; a yaw-rate spike enters Tactile Turning.
+
+The ``snamd`` profile keeps those states and adds:
+
+* contact hysteresis: contact is declared above f_0 but lost only below f_release for
+  ``contact_lost_s`` (the lab's code used the same 1.5 N while holding 1.25 N);
+* a moving carrot along lambda at ``traverse_speed_m_s`` instead of a setpoint always
+  d_step ahead, so the speed does not depend on the autopilot's position gain;
+* rounding outer corners: when the wall ends (contact lost after the settle time) or the
+  yaw rate spikes, Tactile Turning yaws clockwise at psi_dot_c while the carrot moves along
+  lambda at the speed a pivot about the corner needs and the interaction controller keeps
+  the guard on the corner; it ends when the force along C_n exceeds f_psi0 again (the next
+  face) after at least ``turn_min_deg``, or gives up at ``turn_max_deg`` -> Recover;
+* Recover: no new ground covered for ``stuck_time_s`` of traversal -> back away from the
+  wall, slide ``recover_skip_m`` along the last good lambda past the trap, explore towards
+  the wall again. After ``recover_max_attempts`` failures in a row -> Done (stuck gave up);
+* loop closure: back within ``loop_tolerance_m`` of the first contact position after at
+  least ``loop_min_travel_m`` in contact -> Done (loop closed);
+* explicit end reasons (loop closed, max time, stuck gave up, fault, stopped).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import SnamConfig
+from .control import ContactAdmittance, YawAdmittance, frontier_bound
+from .frames import angle_diff, rot_body_to_world, wrap_2pi
+from .types import EndReason, State
+from .vehicle import VehicleGeometry
+
+AXES = {"+X": np.array([1.0, 0.0]), "-X": np.array([-1.0, 0.0]),
+        "+Y": np.array([0.0, 1.0]), "-Y": np.array([0.0, -1.0])}
+# Algorithm 3's MoveDirection table (wall kept on the right).
+MOVE_DIRECTION = {"+X": "+Y", "-X": "-Y", "+Y": "-X", "-Y": "+X"}
+
+
+def contact_normal_from_force(f_body: np.ndarray, threshold: float,
+                              axis: str | None = None) -> str | None:
+    """C_n from a body force: the side the obstacle is on (``-sign(f)``).
+
+    With ``axis`` ('X' or 'Y') only that component is tested (Algorithm 3's
+    CollisionNormal); otherwise the dominant component is used.
+    """
+    fx, fy = float(f_body[0]), float(f_body[1])
+    if axis is None:
+        axis = "X" if abs(fx) >= abs(fy) else "Y"
+    comp = fx if axis == "X" else fy
+    if comp < -threshold:
+        return "+" + axis
+    if comp > threshold:
+        return "-" + axis
+    return None
+
+
+@dataclass
+class FsmInput:
+    t_s: float
+    dt_s: float
+    pos_xy_m: np.ndarray          # world
+    yaw_rad: float
+    yaw_rate_rad_s: float         # filtered
+    f_body_n: np.ndarray          # filtered, what the state machine reacts to
+
+
+@dataclass
+class FsmOutput:
+    setpoint_xy_m: np.ndarray
+    yaw_sp_rad: float
+    state: State
+    contact_normal: str | None
+    move_dir: str | None
+    corner: bool = False                   # lambda changed this tick (BlockMapper)
+    prev_contact_normal: str | None = None
+    events: list[str] = field(default_factory=list)
+    end_reason: EndReason | None = None
+
+
+class SnamFsm:
+    """Pure, deterministic: same inputs, same outputs."""
+
+    def __init__(self, cfg: SnamConfig):
+        self.cfg = cfg
+        self.th = cfg.thresholds
+        self.ctl = cfg.control
+        self.ms = cfg.mission
+        self.geom = VehicleGeometry(cfg.vehicle)
+        self.yaw_adm = YawAdmittance(self.ctl.yaw_adm_wn_rad_s, self.ctl.yaw_adm_zeta)
+        self.contact_adm = ContactAdmittance(self.ctl.contact_adm_m, self.ctl.contact_adm_d,
+                                             self.ctl.contact_adm_k, self.ctl.contact_adm_max_m)
+        self.thesis_turning = self.ctl.turning_mode == "hold"
+        self.frontier_advance = self.ctl.advance == "frontier"
+        self.state = State.IDLE
+        self.t_state = 0.0
+        self.t_start: float | None = None
+        self.cn: str | None = None
+        self.lam: str | None = None
+        self.end_reason: EndReason | None = None
+        # exploration line (world)
+        self.line_origin = np.zeros(2)
+        self.line_dir = np.array([1.0, 0.0])
+        self.carrot_s = 0.0
+        self.sp_xy = np.zeros(2)
+        self.yaw_sp = 0.0
+        # traversal / turning
+        self.lost_s = 0.0
+        self.turn_sign = -1.0
+        self.turned_rad = 0.0
+        self.turn_yaw = 0.0
+        self.lam_carrot = 0.0
+        self._lead_pos: np.ndarray | None = None
+        # progress, recover, loop closure
+        self.visited: set[tuple[int, int]] = set()
+        self.no_progress_s = 0.0
+        self.progress_cells_since_recover = 0
+        self.good_cn_world: np.ndarray | None = None
+        self.good_lam_world: np.ndarray | None = None
+        self.recover_attempts = 0
+        self.recover_phase = 0
+        self.recover_target = np.zeros(2)
+        self.recover_t = 0.0
+        self.first_contact_xy: np.ndarray | None = None
+        self.travel_m = 0.0
+        self.last_xy: np.ndarray | None = None
+        self.left_start = False
+
+    # ------------------------------------------------------------------ helpers
+    def _enter(self, state: State, t: float, events: list[str], why: str = "") -> None:
+        if state != self.state:
+            events.append(f"state {self.state.name} -> {state.name}" + (f" ({why})" if why else ""))
+        self.state = state
+        self.t_state = t
+
+    def _finish(self, reason: EndReason, t: float, events: list[str], pos: np.ndarray) -> None:
+        self.end_reason = reason
+        self.sp_xy = pos.copy()
+        self._enter(State.DONE, t, events, reason.value)
+
+    def _start_exploration(self, t: float, pos: np.ndarray, direction: np.ndarray,
+                           events: list[str], why: str) -> None:
+        self.line_origin = pos.copy()
+        self.line_dir = direction / np.linalg.norm(direction)
+        self.carrot_s = 0.0
+        self._enter(State.EXPLORATION, t, events, why)
+
+    def _start_traversal(self, t: float, cn: str, events: list[str], why: str) -> None:
+        if self.cn != cn:
+            events.append(f"contact normal {cn}, move direction {MOVE_DIRECTION[cn]}")
+        self.cn, self.lam = cn, MOVE_DIRECTION[cn]
+        self.lost_s = 0.0
+        self.lam_carrot = 0.0
+        self._lead_pos = None
+        self._enter(State.TACTILE_TRAVERSAL, t, events, why)
+
+    def _start_turning(self, t: float, sign: float, events: list[str], why: str) -> None:
+        self.turn_sign = sign
+        self.turned_rad = 0.0
+        self.turn_yaw = self.yaw_adm.value_unwrapped
+        self.lam_carrot = 0.0
+        self._lead_pos = None
+        self._enter(State.TACTILE_TURNING, t, events, why)
+
+    def _start_recover(self, t: float, pos: np.ndarray, yaw: float, events: list[str],
+                       why: str) -> None:
+        if not self.ms.recover_enabled:
+            self._finish(EndReason.STUCK_GAVE_UP, t, events, pos)
+            return
+        if self.recover_attempts >= self.ms.recover_max_attempts:
+            events.append(f"stuck: {why}; {self.recover_attempts} recoveries did not help")
+            self._finish(EndReason.STUCK_GAVE_UP, t, events, pos)
+            return
+        self.recover_attempts += 1
+        self.progress_cells_since_recover = 0
+        rot = rot_body_to_world(yaw)
+        if self.good_cn_world is None:
+            cn_b = AXES[self.cn] if self.cn else np.array([1.0, 0.0])
+            self.good_cn_world = rot @ cn_b
+            self.good_lam_world = rot @ AXES[MOVE_DIRECTION[self.cn or "+X"]]
+        self.recover_phase = 1
+        self.recover_target = pos - self.ms.recover_backoff_m * self.good_cn_world
+        self.recover_t = t
+        events.append(f"recover attempt {self.recover_attempts}: {why}")
+        self._enter(State.RECOVER, t, events, why)
+
+    def _note_progress(self, pos: np.ndarray, yaw: float, dt: float) -> None:
+        """New ground covered in contact = progress (a coarse visited-cell set)."""
+        res = self.ms.stuck_progress_m
+        cell = (int(math.floor(pos[0] / res)), int(math.floor(pos[1] / res)))
+        if cell not in self.visited:
+            self.visited.add(cell)
+            self.no_progress_s = 0.0
+            self.progress_cells_since_recover += 1
+            if self.progress_cells_since_recover >= 20:
+                self.recover_attempts = 0
+            if self.cn is not None:
+                rot = rot_body_to_world(yaw)
+                self.good_cn_world = rot @ AXES[self.cn]
+                self.good_lam_world = rot @ AXES[self.lam]
+        else:
+            self.no_progress_s += dt
+
+    # ------------------------------------------------------------------ step
+    def stop(self, t_s: float, reason: EndReason = EndReason.STOPPED) -> list[str]:
+        """End the mission from outside: hold where the vehicle last was."""
+        events: list[str] = []
+        if self.state != State.DONE:
+            pos = self.last_xy if self.last_xy is not None else self.sp_xy
+            self._finish(reason, t_s, events, pos)
+        return events
+
+    def start(self, t_s: float, pos_xy: np.ndarray, yaw_rad: float) -> list[str]:
+        """Begin the mission at the current pose, exploring along the body's +x."""
+        events: list[str] = []
+        self.t_start = t_s
+        self.yaw_adm.reset(yaw_rad)
+        self.yaw_sp = wrap_2pi(yaw_rad)
+        self.sp_xy = np.asarray(pos_xy, float).copy()
+        self.last_xy = self.sp_xy.copy()
+        self._start_exploration(t_s, self.sp_xy, rot_body_to_world(yaw_rad) @ [1.0, 0.0],
+                                events, "mission start")
+        return events
+
+    def step(self, inp: FsmInput) -> FsmOutput:
+        events: list[str] = []
+        pos = np.asarray(inp.pos_xy_m, float)
+        if self.state == State.IDLE:
+            events += self.start(inp.t_s, pos, inp.yaw_rad)
+        dt = inp.dt_s
+        f = np.asarray(inp.f_body_n, float)
+        th = self.th
+        corner = False
+        prev_cn = self.cn
+        yaw_des = self.yaw_adm.step(inp.yaw_rad, dt)
+        rot = rot_body_to_world(inp.yaw_rad)
+        in_contact_state = self.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
+        if self.last_xy is not None and in_contact_state:
+            self.travel_m += float(np.linalg.norm(pos - self.last_xy))
+        self.last_xy = pos.copy()
+
+        if self.state != State.DONE and self.t_start is not None \
+                and inp.t_s - self.t_start >= self.ms.max_time_s:
+            self._finish(EndReason.MAX_TIME, inp.t_s, events, pos)
+
+        st = self.state
+        if st == State.EXPLORATION:
+            yaw_rate_hit = abs(inp.yaw_rate_rad_s) > th.yaw_rate_turn_rad_s
+            cn = contact_normal_from_force(f, th.f_contact_n)
+            if self.thesis_turning and yaw_rate_hit:
+                self._start_turning(inp.t_s, math.copysign(1.0, inp.yaw_rate_rad_s), events,
+                                    "yaw rate above psi_dot_0")
+            elif cn is not None:
+                if self.first_contact_xy is None:
+                    self.first_contact_xy = pos.copy()
+                    events.append(f"first contact at ({pos[0]:.3f}, {pos[1]:.3f})")
+                self.contact_adm.reset()
+                self._start_traversal(inp.t_s, cn, events, "force above f_0")
+            else:
+                s_proj = float((pos - self.line_origin) @ self.line_dir)
+                if self.frontier_advance:
+                    s = s_proj + th.d_step_m
+                else:
+                    self.carrot_s = min(self.carrot_s + self.ctl.explore_speed_m_s * dt,
+                                        s_proj + th.d_step_m)
+                    self.carrot_s = max(self.carrot_s, s_proj)
+                    s = self.carrot_s
+                self.sp_xy = self.line_origin + s * self.line_dir
+                self.yaw_sp = yaw_des
+
+        elif st == State.TACTILE_TRAVERSAL:
+            self._traverse(inp, f, pos, rot, yaw_des, events)
+            corner = self.cn != prev_cn
+        elif st == State.TACTILE_TURNING:
+            self._turn(inp, f, pos, rot, dt, events)
+        elif st == State.RECOVER:
+            self._recover(inp, pos, events)
+        # DONE: hold sp_xy / yaw_sp
+
+        if self.state == State.TACTILE_TRAVERSAL and st == State.TACTILE_TRAVERSAL:
+            self._note_progress(pos, inp.yaw_rad, dt)
+            if self.ms.recover_enabled and self.no_progress_s > self.ms.stuck_time_s:
+                self.no_progress_s = 0.0
+                self._start_recover(inp.t_s, pos, inp.yaw_rad, events,
+                                    f"no progress for {self.ms.stuck_time_s:g} s in contact")
+        if (self.ms.loop_closure_enabled and self.first_contact_xy is not None
+                and self.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
+                and self.travel_m >= self.ms.loop_min_travel_m
+                and np.linalg.norm(pos - self.first_contact_xy) < self.ms.loop_tolerance_m):
+            events.append(f"loop closed after {self.travel_m:.2f} m in contact")
+            self._finish(EndReason.LOOP_CLOSED, inp.t_s, events, pos)
+
+        if self.state != State.DONE:
+            self.sp_xy = frontier_bound(self.sp_xy, pos, th.d_step_m, inp.yaw_rad)
+        return FsmOutput(self.sp_xy.copy(), wrap_2pi(self.yaw_sp), self.state, self.cn,
+                         self.lam, corner, prev_cn, events, self.end_reason)
+
+    # ------------------------------------------------------------------ states
+    def _contact_setpoint(self, pos: np.ndarray, rot: np.ndarray, f: np.ndarray,
+                          along_lam_m: float, dt: float) -> None:
+        cn_b = AXES[self.cn]
+        f_n = -float(f @ cn_b)             # pressing force, positive in contact
+        x_adm = self.contact_adm.step(self.th.f_des_n, f_n, dt)
+        delta_b = along_lam_m * AXES[self.lam] + x_adm * cn_b
+        self.sp_xy = pos + rot @ delta_b
+
+    def _lambda_advance(self, speed: float, dt: float, pos: np.ndarray,
+                        rot: np.ndarray) -> float:
+        """Lead of the setpoint along lambda.
+
+        thesis: always d_step (eq 3.11's frontier). snamd: a carrot that moves along lambda
+        at ``speed`` in the world and is never more than d_step ahead nor behind the vehicle,
+        so the vehicle's speed is ours, not the autopilot's position gain times d_step.
+        """
+        if self.frontier_advance:
+            return self.th.d_step_m
+        lam_w = rot @ AXES[self.lam]
+        moved = 0.0 if self._lead_pos is None else float((pos - self._lead_pos) @ lam_w)
+        self._lead_pos = pos.copy()
+        self.lam_carrot = min(max(self.lam_carrot + speed * dt - moved, 0.0), self.th.d_step_m)
+        return self.lam_carrot
+
+    def _traverse(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
+                  yaw_des: float, events: list[str]) -> None:
+        th = self.th
+        lam_axis = self.lam[1]
+        new_cn = contact_normal_from_force(f, th.f_contact_n, lam_axis)
+        # a wall ahead along lambda: a concave corner (snamd ignores a force from behind)
+        if new_cn is not None and new_cn != self.cn and (self.thesis_turning
+                                                        or new_cn == self.lam):
+            events.append(f"contact normal {self.cn} -> {new_cn} (concave corner)")
+            self.cn, self.lam = new_cn, MOVE_DIRECTION[new_cn]
+            self.lam_carrot = 0.0
+            self._lead_pos = None
+            self.contact_adm.reset()
+            self.lost_s = 0.0
+        f_n = -float(f @ AXES[self.cn])
+        self.lost_s = self.lost_s + inp.dt_s if f_n < th.f_release_n else 0.0
+        yaw_rate_hit = abs(inp.yaw_rate_rad_s) > th.yaw_rate_turn_rad_s
+        settled = inp.t_s - self.t_state >= th.contact_settle_s
+        if self.thesis_turning:
+            if yaw_rate_hit:
+                self._start_turning(inp.t_s, math.copysign(1.0, inp.yaw_rate_rad_s), events,
+                                    "yaw rate above psi_dot_0")
+                return
+        elif settled and (yaw_rate_hit or self.lost_s >= th.contact_lost_s):
+            self._start_turning(inp.t_s, -1.0, events,
+                                "yaw rate above psi_dot_0" if yaw_rate_hit else "wall ended")
+            return
+        adv = self._lambda_advance(self.ctl.traverse_speed_m_s, inp.dt_s, pos, rot)
+        self._contact_setpoint(pos, rot, f, adv, inp.dt_s)
+        self.yaw_sp = yaw_des
+
+    def _turn(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
+              dt: float, events: list[str]) -> None:
+        th = self.th
+        step = th.turn_rate_rad_s * dt
+        self.turned_rad += step
+        self.turn_yaw += self.turn_sign * step
+        # keep the admittance's state on the commanded yaw so Traversal resumes smoothly
+        self.yaw_adm.offset(angle_diff(self.turn_yaw, self.yaw_adm.value_unwrapped))
+        self.yaw_sp = self.turn_yaw
+        if self.thesis_turning:
+            cn = contact_normal_from_force(f, th.f_turn_contact_n)
+            if cn is not None:
+                self.contact_adm.reset()
+                self._start_traversal(inp.t_s, cn, events, "force above f_psi0")
+            elif self.turned_rad >= math.radians(th.turn_max_deg):
+                self._start_traversal(inp.t_s, self.cn or "+X", events, "turn limit")
+            # position held (x_sp(k) = x_sp(k-1))
+            return
+        f_n = -float(f @ AXES[self.cn])
+        if f_n > th.f_turn_contact_n and self.turned_rad >= math.radians(th.turn_min_deg):
+            self._start_traversal(inp.t_s, self.cn, events, "force above f_psi0")
+            return
+        if self.turned_rad >= math.radians(th.turn_max_deg):
+            self._start_recover(inp.t_s, pos, inp.yaw_rad, events,
+                                f"turned {th.turn_max_deg:g} deg without contact")
+            return
+        pivot_speed = th.turn_rate_rad_s * self.geom.half_extent_m()
+        adv = self._lambda_advance(pivot_speed, dt, pos, rot)
+        self._contact_setpoint(pos, rot, f, adv, dt)
+
+    def _recover(self, inp: FsmInput, pos: np.ndarray, events: list[str]) -> None:
+        cn_w, lam_w = self.good_cn_world, self.good_lam_world
+        near = np.linalg.norm(pos - self.recover_target) < 0.03
+        timeout = inp.t_s - self.recover_t > 6.0
+        if self.recover_phase == 1 and (near or timeout):
+            self.recover_phase = 2
+            self.recover_t = inp.t_s
+            self.recover_target = self.recover_target + self.ms.recover_skip_m * lam_w
+        elif self.recover_phase == 2 and (near or timeout):
+            self.contact_adm.reset()
+            self.cn = None
+            self._start_exploration(inp.t_s, pos, cn_w, events, "recovered, back to the wall")
+            return
+        # hold the yaw; move the setpoint towards the target at most d_step ahead
+        self.sp_xy = self.recover_target.copy()

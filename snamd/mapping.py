@@ -1,0 +1,156 @@
+"""Mappers: turn contact into obstacle-boundary points (world frame, metres).
+
+One interface, two mappers. The core calls ``update`` every tick while mapping is active
+(armed and the force above f_map, released below f_map_stop on both axes).
+
+* :class:`BlockMapper` - the thesis' Algorithm 4, a faithful baseline: a 0.25 x 0.08 x
+  0.5 m block of points (10,000) centred 0.21 m along C_n (the bounding-box edge of the
+  CAD model), and a right-angled corner block (30,000) centred 0.417 m along the bisector
+  of the old and new C_n when lambda changes. The thesis does not say how often a block is
+  added; we add one each time the vehicle has moved a block length (0.25 m) since the last
+  block, which gives the continuous band of its Figure 22.
+* :class:`ContactMapper` - ours: the actual contact point on the rim of each touching guard,
+  ``c_i + r_g * (-f_i / |f_i|)`` in the body frame (a circular guard touches where the
+  force through its centre meets the rim), with ``c_i`` the guard centre *after* the arm's
+  bend. With no arm sensors the touching guards are the ones whose rim reaches furthest
+  towards the obstacle (the support point of the guards in the direction ``-f``). Points are
+  de-duplicated on a ``grid_m`` grid, so the map grows with wall length, not flight time.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol
+
+import numpy as np
+
+from .config import MappingConfig
+from .vehicle import VehicleGeometry
+
+
+class Mapper(Protocol):
+    def update(self, *, pos_enu_m: np.ndarray, yaw_rad: float, f_body_n: np.ndarray,
+               guard_f_body_n: np.ndarray | None, bend_rad: np.ndarray | None,
+               contact_normal_body: np.ndarray | None, corner: bool,
+               prev_contact_normal_body: np.ndarray | None) -> np.ndarray:
+        """New map points (N, 3) for this tick."""
+        ...
+
+
+def _to_world(pos: np.ndarray, yaw: float, pts_b: np.ndarray) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    x = pos[0] + c * pts_b[:, 0] - s * pts_b[:, 1]
+    y = pos[1] + s * pts_b[:, 0] + c * pts_b[:, 1]
+    z = pos[2] + (pts_b[:, 2] if pts_b.shape[1] > 2 else 0.0)
+    return np.stack([x, y, np.broadcast_to(z, x.shape)], axis=1)
+
+
+class ContactMapper:
+    def __init__(self, geom: VehicleGeometry, cfg: MappingConfig, min_force_n: float = 0.3):
+        self.geom = geom
+        self.cfg = cfg
+        self.min_force_n = min_force_n
+        self.cells: set[tuple[int, int]] = set()
+
+    def contact_points_body(self, f_body_n: np.ndarray, guard_f_body_n: np.ndarray | None,
+                            bend_rad: np.ndarray | None) -> np.ndarray:
+        """(K, 2) contact points on the guard rims, body frame."""
+        g = self.geom
+        bends = None if bend_rad is None else np.where(np.isfinite(bend_rad), bend_rad, 0.0)
+        centres = g.guard_centres_body_m(bends)
+        pts = []
+        if guard_f_body_n is not None and np.any(np.linalg.norm(guard_f_body_n, axis=1) > 0):
+            for i, fi in enumerate(guard_f_body_n):
+                n = float(np.linalg.norm(fi))
+                if n > 1e-9:
+                    pts.append(centres[i] - g.guard_radius_m * fi / n)
+            return np.asarray(pts).reshape(-1, 2)
+        n = float(np.linalg.norm(f_body_n))
+        if n < self.min_force_n:
+            return np.zeros((0, 2))
+        u = -np.asarray(f_body_n) / n           # towards the obstacle
+        support = centres @ u
+        touching = support >= support.max() - 0.01
+        return centres[touching] + g.guard_radius_m * u
+
+    def update(self, *, pos_enu_m, yaw_rad, f_body_n, guard_f_body_n, bend_rad,
+               contact_normal_body=None, corner=False, prev_contact_normal_body=None
+               ) -> np.ndarray:
+        pts_b = self.contact_points_body(f_body_n, guard_f_body_n, bend_rad)
+        if len(pts_b) == 0:
+            return np.zeros((0, 3))
+        pos = np.asarray(pos_enu_m, float).copy()
+        if self.cfg.height_m != 0.0:
+            pos[2] = self.cfg.height_m
+        w = _to_world(pos, yaw_rad, pts_b)
+        out = []
+        grid = self.cfg.grid_m
+        for p in w:
+            cell = (int(math.floor(p[0] / grid)), int(math.floor(p[1] / grid)))
+            if cell not in self.cells:
+                self.cells.add(cell)
+                out.append(p)
+        return np.asarray(out).reshape(-1, 3)
+
+
+def _block_points(n: int, size: tuple[float, float, float], rng: np.random.Generator
+                  ) -> np.ndarray:
+    """n points uniformly inside a box (length along local x, thickness y, height z)."""
+    return (rng.random((n, 3)) - 0.5) * np.asarray(size)
+
+
+class BlockMapper:
+    BLOCK = (0.25, 0.08, 0.5)      # length along the wall, thickness along C_n, height
+    OFFSET_M = 0.21                # obstacle block centre along C_n (bounding-box edge)
+    CORNER_OFFSET_M = 0.417        # corner block centre along the bisector
+
+    def __init__(self, geom: VehicleGeometry, cfg: MappingConfig, seed: int = 0):
+        self.cfg = cfg
+        rng = np.random.default_rng(seed)
+        self.block = _block_points(cfg.block_points, self.BLOCK, rng)
+        # corner block: an L of two bars meeting at its local origin, arms along -x and -y,
+        # 1.5 block lengths each (30,000 points at about the obstacle block's density)
+        n_half = cfg.corner_block_points // 2
+        arm_len = 1.5 * self.BLOCK[0]
+        a = _block_points(n_half, (arm_len, self.BLOCK[1], self.BLOCK[2]), rng)
+        a[:, 0] -= arm_len / 2
+        b = _block_points(cfg.corner_block_points - n_half,
+                          (self.BLOCK[1], arm_len, self.BLOCK[2]), rng)
+        b[:, 1] -= arm_len / 2
+        self.corner_block = np.vstack([a, b])
+        self.last_xy: np.ndarray | None = None
+
+    def update(self, *, pos_enu_m, yaw_rad, f_body_n, guard_f_body_n, bend_rad,
+               contact_normal_body=None, corner=False, prev_contact_normal_body=None
+               ) -> np.ndarray:
+        if contact_normal_body is None:
+            return np.zeros((0, 3))
+        pos = np.asarray(pos_enu_m, float).copy()
+        if self.cfg.height_m != 0.0:
+            pos[2] = self.cfg.height_m
+        cn = np.asarray(contact_normal_body, float)
+        if corner and prev_contact_normal_body is not None:
+            pcn = np.asarray(prev_contact_normal_body, float)
+            bis = cn + pcn
+            if np.linalg.norm(bis) < 1e-9:
+                return np.zeros((0, 3))
+            bis /= np.linalg.norm(bis)
+            # local x -> new C_n, local y -> old C_n: the bar along local -x lies on the old
+            # wall running away from the corner, the bar along local -y on the new wall
+            pts = self.corner_block
+            local = pts[:, :1] * cn[None, :] + pts[:, 1:2] * pcn[None, :]
+            body = np.hstack([local + self.CORNER_OFFSET_M * bis, pts[:, 2:3]])
+            self.last_xy = pos[:2].copy()
+            return _to_world(pos, yaw_rad, body)
+        if self.last_xy is not None and np.linalg.norm(pos[:2] - self.last_xy) < self.BLOCK[0]:
+            return np.zeros((0, 3))
+        self.last_xy = pos[:2].copy()
+        along = np.array([-cn[1], cn[0]])         # the wall's direction in the body frame
+        pts = self.block
+        local = pts[:, :1] * along[None, :] + pts[:, 1:2] * cn[None, :]
+        body = np.hstack([local + self.OFFSET_M * cn, pts[:, 2:3]])
+        return _to_world(pos, yaw_rad, body)
+
+
+def make_mapper(geom: VehicleGeometry, cfg: MappingConfig) -> ContactMapper | BlockMapper:
+    return BlockMapper(geom, cfg) if cfg.mapper == "block" else ContactMapper(geom, cfg)

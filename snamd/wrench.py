@@ -1,0 +1,215 @@
+"""External planar force on the vehicle: odometry residual, arm springs, Kalman fusion.
+
+Sign convention: the estimate is the force the *obstacle exerts on the vehicle*. A wall in
+front pushes the vehicle backwards, so head-on contact reads ``f_body_n[0] < 0``. The state
+machine turns that into the contact normal ``C_n`` (the body side the obstacle is on) as
+``C_n = -sign(f)``; see snamd/fsm.py.
+
+1. **Odometry residual** (the estimator of the thesis' lab): Newton in the world frame,
+   ``m a = T R e3 - m g e3 + f_ext``, so ``f_ext = m a - T R e3 + m g e3``. With altitude held,
+   the thrust magnitude follows from the vertical balance ``T (R e3)_z = m (g + a_z)``, and
+   the horizontal thrust is ``T (R e3)_xy``: the tilt the autopilot flies is what carries the
+   horizontal thrust. ``a`` is the finite difference of the reported velocity between two
+   odometry samples, which is the *mean* acceleration over that interval; the thrust is
+   therefore averaged over the same interval (trapezoid) so the two terms line up in time.
+   A first-order low-pass (``accel_lowpass_hz``) tames the differentiation noise.
+
+2. **Arm springs**: a propeller guard is a circle, so a frictionless contact force on it
+   acts through its centre and its moment about the hinge is ``L (t . F)`` (see
+   snamd/vehicle.py). The spring therefore measures ``t_i . F_i = k theta_i / L`` exactly:
+   the force component along the arm's tangent. To turn that scalar into a vector we need
+   the force direction ``d``: the fused estimate's direction when it is strong enough
+   (``direction_min_n``) and consistent with the bend's sign, otherwise the body axis that
+   pushes that guard inward with the bend's sign (a wall conformed to a body side, which the
+   yaw admittance produces). The measurement is then ``F_i = (k theta_i / L) / (t_i . d) d``,
+   trusted along ``d`` (``arm_sigma_n``) and only loosely across it (``arm_perp_sigma_n``),
+   so the odometry residual keeps the direction honest.
+
+3. **Fusion**: a Kalman filter (filterpy) on the world-frame force (a random walk whose rate
+   is ``process_sigma_n_s``; the world frame because a wall's force does not turn when the
+   vehicle yaws) with two measurements per tick, the residual and the arm vector. With no
+   arm sensors (a rigid drone, or every IMU dead) it runs on the residual alone and
+   detection is slower but still works.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from .config import VehicleConfig, WrenchConfig
+from .frames import rot_body_to_world, thrust_axis_world, yaw_from_quat
+from .types import ArmAngles, Odometry
+from .vehicle import VehicleGeometry
+
+_BODY_AXES = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+
+
+@dataclass(frozen=True)
+class ArmForces:
+    """What the arm springs say this tick (body frame)."""
+
+    f_body_n: np.ndarray          # (2,) sum over guards
+    cov_body_n2: np.ndarray       # (2, 2)
+    guard_f_body_n: np.ndarray    # (n, 2) per guard (zeros when not in contact)
+    bend_rad: np.ndarray          # (n,) bend minus neutral, NaN for a missing arm
+    in_contact: np.ndarray        # (n,) bool
+    n_ok: int                     # arms with a valid sample
+
+
+def arm_bends_rad(geom: VehicleGeometry, arms: ArmAngles | None, t_s: float,
+                  timeout_s: float) -> np.ndarray:
+    """Bend relative to the calibrated neutral, clamped to the mechanical range; NaN when
+    the arm's sample is missing, stale or non-finite."""
+    out = np.full(geom.n_arms, np.nan)
+    if arms is None or t_s - arms.t_s > timeout_s or len(arms.angle_rad) != geom.n_arms:
+        return out
+    for i, a in enumerate(arms.angle_rad):
+        if a is not None and math.isfinite(a):
+            out[i] = float(np.clip(a - geom.neutral_rad[i], -geom.range_rad, geom.range_rad))
+    return out
+
+
+def arm_spring_forces(geom: VehicleGeometry, bend_rad: np.ndarray, cfg: WrenchConfig,
+                      prior_dir_body: np.ndarray | None = None) -> ArmForces:
+    """Contact force on each guard from its spring bend (see module doc, item 2)."""
+    n = geom.n_arms
+    guard_f = np.zeros((n, 2))
+    in_contact = np.zeros(n, dtype=bool)
+    ok = np.isfinite(bend_rad)
+    tangents = geom.arm_tangents_body(np.where(ok, bend_rad, 0.0))
+    centres = geom.guard_centres_body_m(np.where(ok, bend_rad, 0.0))
+    deadband = math.radians(cfg.arm_deadband_deg)
+    cov = np.zeros((2, 2))
+    for i in range(n):
+        th = bend_rad[i]
+        if not ok[i] or abs(th) < deadband:
+            continue
+        z = geom.stiffness_nm_rad * th / geom.lever_m      # t . F  [N]
+        t = tangents[i]
+        d = None
+        if prior_dir_body is not None:
+            s = float(t @ prior_dir_body)
+            if abs(s) > 0.25 and s * z > 0:
+                d = prior_dir_body
+        if d is None:
+            # body axis pushing this guard inward (obstacle on the guard's side) whose
+            # tangential projection has the bend's sign; most sensitive one wins
+            best = 0.0
+            for ax in _BODY_AXES:
+                s = float(t @ ax)
+                if s * z > 0 and float(centres[i] @ -ax) > 0 and abs(s) > best:
+                    best, d = abs(s), ax
+        if d is None:
+            continue
+        s = float(t @ d)
+        guard_f[i] = (z / s) * d
+        in_contact[i] = True
+        perp = np.array([-d[1], d[0]])
+        sig_along = cfg.arm_sigma_n / abs(s)
+        cov += sig_along**2 * np.outer(d, d) + cfg.arm_perp_sigma_n**2 * np.outer(perp, perp)
+    return ArmForces(guard_f.sum(axis=0), cov, guard_f, bend_rad, in_contact, int(ok.sum()))
+
+
+class OdometryResidual:
+    """f_ext (world, horizontal) = m a - T (R e3)_xy, from consecutive odometry samples."""
+
+    def __init__(self, mass_kg: float, cfg: WrenchConfig):
+        self.m = mass_kg
+        self.g = cfg.gravity_m_s2
+        self.fc_hz = cfg.accel_lowpass_hz
+        self._prev: Odometry | None = None
+        self._f: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._prev, self._f = None, None
+
+    def _thrust_world(self, q_wb, a_z: float) -> np.ndarray:
+        axis = thrust_axis_world(q_wb)
+        tz = max(float(axis[2]), 0.2)
+        return self.m * (self.g + a_z) * np.asarray(axis[:2]) / tz
+
+    def update(self, odom: Odometry) -> np.ndarray | None:
+        """New residual (world, N) or None until two distinct samples were seen."""
+        prev = self._prev
+        if prev is not None and odom.t_s <= prev.t_s:
+            return self._f            # same sample again: nothing new to differentiate
+        self._prev = odom
+        if prev is None:
+            return None
+        dt = odom.t_s - prev.t_s
+        if dt > 0.5:                  # a gap: restart the difference, keep the filter
+            return self._f
+        a = (np.asarray(odom.vel_enu_m_s) - np.asarray(prev.vel_enu_m_s)) / dt
+        thrust = 0.5 * (self._thrust_world(odom.q_wb, a[2]) + self._thrust_world(prev.q_wb, a[2]))
+        f = self.m * a[:2] - thrust
+        if self._f is None:
+            self._f = f
+        else:
+            alpha = 1.0 - math.exp(-2.0 * math.pi * self.fc_hz * dt)
+            self._f = self._f + alpha * (f - self._f)
+        return self._f
+
+
+class WrenchEstimator:
+    """Fused external force; `update` once per control tick."""
+
+    def __init__(self, vehicle: VehicleConfig, cfg: WrenchConfig):
+        self.cfg = cfg
+        self.geom = VehicleGeometry(vehicle)
+        self.use_arms = vehicle.has_arm_sensors and cfg.source in ("fused", "arms")
+        self.use_odom = cfg.source in ("fused", "odometry")
+        self.residual = OdometryResidual(vehicle.mass_kg, cfg)
+        kf = KalmanFilter(dim_x=2, dim_z=2)
+        kf.x = np.zeros(2)
+        kf.F = np.eye(2)
+        kf.H = np.eye(2)
+        kf.P = np.eye(2) * 1.0
+        self.kf = kf
+        self._t: float | None = None
+        self.last_arms: ArmForces | None = None
+
+    def update(self, t_s: float, odom: Odometry, arms: ArmAngles | None
+               ) -> tuple[np.ndarray, np.ndarray, ArmForces | None]:
+        """Returns (f_world_n (2,), covariance_world (2, 2), arm forces or None)."""
+        dt = 0.02 if self._t is None else max(t_s - self._t, 1e-4)
+        self._t = t_s
+        kf = self.kf
+        kf.predict(Q=np.eye(2) * (self.cfg.process_sigma_n_s**2) * dt)
+        yaw = yaw_from_quat(odom.q_wb)
+        rot = rot_body_to_world(yaw)
+        arm_f = None
+        if self.use_arms:
+            bends = arm_bends_rad(self.geom, arms, t_s, self.cfg.arm_timeout_s)
+            prior = None
+            f_body_prev = rot.T @ kf.x
+            if np.linalg.norm(f_body_prev) > self.cfg.direction_min_n:
+                prior = f_body_prev / np.linalg.norm(f_body_prev)
+            arm_f = arm_spring_forces(self.geom, bends, self.cfg, prior)
+            self.last_arms = arm_f
+            if arm_f.n_ok > 0:
+                # arms that are healthy and unbent also say "no force on this guard"
+                cov = arm_f.cov_body_n2
+                if not arm_f.in_contact.any():
+                    cov = np.eye(2) * self.cfg.arm_perp_sigma_n**2
+                kf.update(rot @ arm_f.f_body_n, R=rot @ cov @ rot.T)
+        if self.use_odom:
+            r = self.residual.update(odom)
+            if r is not None:
+                kf.update(r, R=np.eye(2) * self.cfg.odom_sigma_n**2)
+        elif self.use_arms and (arm_f is None or arm_f.n_ok == 0):
+            # arms-only source with every arm gone: decay towards "no known force"
+            kf.update(np.zeros(2), R=np.eye(2) * 4.0)
+        if not np.all(np.isfinite(kf.x)):
+            kf.x = np.zeros(2)
+            kf.P = np.eye(2)
+        return kf.x.copy(), kf.P.copy(), arm_f
+
+    @property
+    def source_label(self) -> str:
+        if self.use_arms and self.use_odom:
+            return "fused"
+        return "arms" if self.use_arms else "odometry"

@@ -1,0 +1,338 @@
+"""Frames: eqs 3.1-3.3/3.10, angle wrapping, quaternions, NED/FRD <-> ENU/FLU."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from snamd import frames as fr
+
+TWO_PI = 2.0 * math.pi
+E1, E2, E3 = np.eye(3)
+
+angles = st.floats(min_value=-20.0, max_value=20.0, allow_nan=False)
+
+
+def quat_axis_angle(axis, angle_rad: float) -> np.ndarray:
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    return np.concatenate([[math.cos(angle_rad / 2)], math.sin(angle_rad / 2) * a])
+
+
+def quat_zyx(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """Rz(yaw) Ry(pitch) Rx(roll)."""
+    qz = quat_axis_angle(E3, yaw)
+    qy = quat_axis_angle(E2, pitch)
+    qx = quat_axis_angle(E1, roll)
+    return fr.quat_multiply(fr.quat_multiply(qz, qy), qx)
+
+
+@st.composite
+def unit_quats(draw) -> np.ndarray:
+    v = np.array([draw(st.floats(-1.0, 1.0)) for _ in range(4)])
+    if np.linalg.norm(v) < 1e-3:
+        v = np.array([1.0, 0.0, 0.0, 0.0])
+    return v / np.linalg.norm(v)
+
+
+# --------------------------------------------------------------------------- planar
+
+
+@given(angles)
+def test_rotations_orthonormal_and_eq32_is_inverse_of_eq31(yaw):
+    r_wb = fr.rot_body_to_world(yaw)
+    r_bw = fr.rot_world_to_body(yaw)
+    np.testing.assert_allclose(r_wb @ r_wb.T, np.eye(2), atol=1e-15)
+    assert np.linalg.det(r_wb) == pytest.approx(1.0, abs=1e-15)
+    np.testing.assert_allclose(r_bw @ r_wb, np.eye(2), atol=1e-15)
+    np.testing.assert_allclose(r_bw, fr.rot_body_to_world(-yaw), atol=1e-15)  # eq 3.2
+    np.testing.assert_array_equal(r_bw, r_wb.T)
+
+
+@given(angles, st.floats(-100, 100), st.floats(-100, 100))
+def test_body_world_round_trip(yaw, x, y):
+    v = np.array([x, y])
+    np.testing.assert_allclose(fr.world_to_body(fr.body_to_world(v, yaw), yaw), v, atol=1e-12)
+    np.testing.assert_allclose(fr.body_to_world(fr.world_to_body(v, yaw), yaw), v, atol=1e-12)
+    assert np.linalg.norm(fr.body_to_world(v, yaw)) == pytest.approx(np.linalg.norm(v))
+
+
+def test_known_force_at_yaw_90_deg():
+    yaw = math.pi / 2  # facing world +y (north)
+    # A push on the vehicle's nose from the front (force pointing backwards, body -x)
+    # is a world -y force; a world +x (east) force is on the vehicle's right, body -y.
+    np.testing.assert_allclose(fr.body_to_world([-1.0, 0.0], yaw), [0.0, -1.0], atol=1e-15)
+    np.testing.assert_allclose(fr.body_to_world([1.0, 0.0], yaw), [0.0, 1.0], atol=1e-15)
+    np.testing.assert_allclose(fr.world_to_body([1.0, 0.0], yaw), [0.0, -1.0], atol=1e-15)
+    np.testing.assert_allclose(fr.world_to_body([0.0, 2.0], yaw), [2.0, 0.0], atol=1e-15)
+
+
+def test_planar_broadcast_over_rows():
+    rows = np.array([[1.0, 0.0], [0.0, 1.0], [3.0, -4.0]])
+    out = fr.body_to_world(rows, 0.3)
+    for r, o in zip(rows, out, strict=True):
+        np.testing.assert_allclose(o, fr.body_to_world(r, 0.3), atol=1e-15)
+    with pytest.raises(ValueError):
+        fr.body_to_world([1.0, 2.0, 3.0], 0.0)
+
+
+# --------------------------------------------------------------------------- wrapping
+
+
+def test_wrap_2pi_edges():
+    assert fr.wrap_2pi(-math.pi) == math.pi
+    assert fr.wrap_2pi(math.pi) == math.pi
+    assert fr.wrap_2pi(TWO_PI) == 0.0
+    assert fr.wrap_2pi(0.0) == 0.0
+    for tiny in (-1e-17, -1e-300, -5e-324):
+        r = fr.wrap_2pi(tiny)  # would round to exactly 2*pi
+        assert r == 0.0 and r < TWO_PI
+    r = fr.wrap_2pi(-0.0)
+    assert r == 0.0 and math.copysign(1.0, r) == 1.0
+    assert fr.wrap_2pi(-1e-9) == pytest.approx(TWO_PI - 1e-9, abs=1e-15)
+    assert fr.wrap_2pi(1000 * TWO_PI + 0.5) == pytest.approx(0.5, abs=1e-10)
+    assert fr.wrap_2pi(-1000 * TWO_PI - 0.5) == pytest.approx(TWO_PI - 0.5, abs=1e-10)
+    assert 0.0 <= fr.wrap_2pi(1e15) < TWO_PI
+    assert isinstance(fr.wrap_2pi(3), float)
+    assert math.isnan(fr.wrap_2pi(math.inf)) and math.isnan(fr.wrap_2pi(math.nan))
+
+
+def test_wrap_pi_edges():
+    assert fr.wrap_pi(math.pi) == -math.pi
+    assert fr.wrap_pi(-math.pi) == -math.pi
+    assert fr.wrap_pi(TWO_PI) == 0.0
+    assert fr.wrap_pi(3 * math.pi) == -math.pi
+    assert fr.wrap_pi(-1e-17) == -1e-17
+    assert fr.wrap_pi(1000 * TWO_PI + 0.5) == pytest.approx(0.5, abs=1e-10)
+    assert fr.angle_diff(0.1, TWO_PI - 0.1) == pytest.approx(0.2, abs=1e-15)
+    assert fr.angle_diff(TWO_PI - 0.1, 0.1) == pytest.approx(-0.2, abs=1e-15)
+    assert math.isnan(fr.wrap_pi(-math.inf))
+
+
+def test_wrap_arrays_match_scalars():
+    xs = np.array([-math.pi, math.pi, TWO_PI, -1e-17, -0.0, 7.0, -7.0, 1e6, np.nan])
+    w2 = fr.wrap_2pi(xs)
+    wp = fr.wrap_pi(xs)
+    assert isinstance(w2, np.ndarray)
+    for x, a, b in zip(xs, w2, wp, strict=True):
+        if math.isnan(x):
+            assert math.isnan(a) and math.isnan(b)
+        else:
+            assert a == fr.wrap_2pi(float(x)) and b == fr.wrap_pi(float(x))
+
+
+@given(st.floats(min_value=-1e9, max_value=1e9, allow_nan=False))
+def test_wrap_ranges_and_equivalence(a):
+    w2, wp = fr.wrap_2pi(a), fr.wrap_pi(a)
+    assert 0.0 <= w2 < TWO_PI
+    assert -math.pi <= wp < math.pi
+    for w in (w2, wp):
+        assert math.cos(w) == pytest.approx(math.cos(a), abs=1e-6)
+        assert math.sin(w) == pytest.approx(math.sin(a), abs=1e-6)
+
+
+def test_yaw_sequence_crossing_pi():
+    true = np.linspace(2.9, 3.4, 51)  # crosses +pi
+    reported = np.arctan2(np.sin(true), np.cos(true))  # PX4-style (-pi, pi]: jumps
+    assert np.max(np.abs(np.diff(reported))) > 6.0
+    steps = [fr.angle_diff(b, a) for a, b in zip(reported[:-1], reported[1:], strict=True)]
+    np.testing.assert_allclose(steps, 0.01, atol=1e-12)
+    assert reported[0] + sum(steps) == pytest.approx(3.4, abs=1e-12)
+    wrapped = [fr.wrap_2pi(r) for r in reported]  # the thesis' fix: continuous at pi
+    assert np.max(np.abs(np.diff(wrapped))) < 0.0100001
+    np.testing.assert_allclose(wrapped, true, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- quaternions
+
+
+@given(unit_quats(), unit_quats(), st.floats(-5, 5), st.floats(-5, 5), st.floats(-5, 5))
+def test_quaternion_algebra(p, q, x, y, z):
+    v = np.array([x, y, z])
+    np.testing.assert_allclose(
+        fr.quat_rotate(fr.quat_multiply(p, q), v), fr.quat_rotate(p, fr.quat_rotate(q, v)),
+        atol=1e-12,
+    )
+    np.testing.assert_allclose(fr.quat_rotate(q, v), fr.quat_to_rotmat(q) @ v, atol=1e-12)
+    np.testing.assert_allclose(
+        fr.quat_rotate(fr.quat_conjugate(q), fr.quat_rotate(q, v)), v, atol=1e-12
+    )
+    np.testing.assert_allclose(fr.quat_multiply(q, fr.quat_conjugate(q)), [1, 0, 0, 0],
+                               atol=1e-15)
+    r = fr.rotmat_to_quat(fr.quat_to_rotmat(q))
+    assert r[0] >= 0.0
+    assert min(np.linalg.norm(r - q), np.linalg.norm(r + q)) < 1e-12  # q and -q: same rotation
+    np.testing.assert_allclose(fr.thrust_axis_world(q), fr.quat_rotate(q, E3), atol=1e-12)
+
+
+def test_quaternion_basics():
+    np.testing.assert_allclose(fr.quat_normalize([2.0, 0, 0, 0]), [1, 0, 0, 0])
+    np.testing.assert_allclose(fr.quat_normalize([0, 0, 0, -3.0]), [0, 0, 0, -1.0])
+    with pytest.raises(ValueError):
+        fr.quat_normalize([0, 0, 0, 0])
+    q90 = fr.quat_from_yaw(math.pi / 2)
+    np.testing.assert_allclose(fr.quat_rotate(q90, E1), E2, atol=1e-15)
+    np.testing.assert_allclose(fr.thrust_axis_world(q90), E3, atol=1e-15)
+    batch = np.stack([q90, fr.quat_from_yaw(1.0)])
+    assert fr.quat_multiply(batch, batch).shape == (2, 4)
+    assert fr.quat_rotate(batch, np.stack([E1, E1])).shape == (2, 3)
+
+
+@given(angles)
+def test_yaw_round_trip_level(yaw):
+    assert fr.angle_diff(fr.yaw_from_quat(fr.quat_from_yaw(yaw)), yaw) == pytest.approx(
+        0.0, abs=1e-12
+    )
+    assert 0.0 <= fr.yaw_from_quat(fr.quat_from_yaw(yaw)) < TWO_PI
+
+
+@given(st.floats(-math.pi, math.pi), st.floats(-1.2, 1.2), st.floats(-1.2, 1.2))
+def test_yaw_and_tilt_of_tilted_attitude(yaw, pitch, roll):
+    q = quat_zyx(yaw, pitch, roll)
+    assert fr.angle_diff(fr.yaw_from_quat(q), yaw) == pytest.approx(0.0, abs=1e-9)
+    r, p = fr.roll_pitch_from_quat(q)
+    assert r == pytest.approx(roll, abs=1e-9)
+    assert p == pytest.approx(pitch, abs=1e-9)
+    # heading really is the horizontal projection of body x
+    bx = fr.quat_rotate(q, E1)
+    assert fr.angle_diff(math.atan2(bx[1], bx[0]), yaw) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_yaw_from_quat_body_x_vertical_uses_body_y():
+    q = quat_zyx(0.7, math.pi / 2, 0.0)  # nose straight down in FLU (pitch +90)
+    assert fr.angle_diff(fr.yaw_from_quat(q), 0.7) == pytest.approx(0.0, abs=1e-7)
+
+
+def test_roll_pitch_and_tilt_signs():
+    r, p = fr.roll_pitch_from_quat(quat_axis_angle(E1, math.radians(35)))
+    assert math.degrees(r) == pytest.approx(35) and p == pytest.approx(0.0, abs=1e-15)
+    r, p = fr.roll_pitch_from_quat(quat_axis_angle(E2, math.radians(-31)))
+    assert math.degrees(p) == pytest.approx(-31) and r == pytest.approx(0.0, abs=1e-15)
+    q = quat_zyx(2.0, math.radians(20), math.radians(10))
+    tilt = math.acos(math.cos(math.radians(20)) * math.cos(math.radians(10)))
+    assert fr.tilt_from_quat(q) == pytest.approx(tilt)
+
+
+@settings(max_examples=300)
+@given(
+    st.floats(0.0, math.radians(40)),
+    st.floats(-math.pi, math.pi),
+    st.floats(-3 * math.pi, 3 * math.pi),
+    st.floats(0.2, 5.0),
+)
+def test_quat_from_thrust_axis_and_yaw_round_trip(tilt, tilt_dir, yaw, scale):
+    axis = np.array([math.sin(tilt) * math.cos(tilt_dir), math.sin(tilt) * math.sin(tilt_dir),
+                     math.cos(tilt)])
+    q = fr.quat_from_thrust_axis_and_yaw(scale * axis, yaw)  # need not be unit
+    assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-14) and q[0] >= 0.0
+    np.testing.assert_allclose(fr.thrust_axis_world(q), axis, atol=1e-12)
+    assert fr.angle_diff(fr.yaw_from_quat(q), yaw) == pytest.approx(0.0, abs=1e-12)
+    assert fr.tilt_from_quat(q) == pytest.approx(tilt, abs=1e-7)
+    r, p = fr.roll_pitch_from_quat(q)
+    assert max(abs(r), abs(p)) <= tilt + 1e-9
+
+
+def test_thrust_axis_inverted_and_horizontal():
+    axis = np.array([0.1, -0.2, -1.0])
+    q = fr.quat_from_thrust_axis_and_yaw(axis, 1.0)
+    np.testing.assert_allclose(fr.thrust_axis_world(q), axis / np.linalg.norm(axis), atol=1e-12)
+    assert fr.angle_diff(fr.yaw_from_quat(q), 1.0) == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError):
+        fr.quat_from_thrust_axis_and_yaw([1.0, 0.0, 0.0], 0.0)
+    with pytest.raises(ValueError):
+        fr.quat_from_thrust_axis_and_yaw([0.0, 0.0, 0.0], 0.0)
+
+
+def test_thrust_axis_tilts_toward_force():
+    # 10 deg tilt toward world +x with the vehicle facing +y: the body leans to its right,
+    # which in FLU is a positive roll (right side down), no pitch.
+    axis = [math.sin(math.radians(10)), 0.0, math.cos(math.radians(10))]
+    q = fr.quat_from_thrust_axis_and_yaw(axis, math.pi / 2)
+    r, p = fr.roll_pitch_from_quat(q)
+    assert math.degrees(r) == pytest.approx(10.0)
+    assert p == pytest.approx(0.0, abs=1e-12)
+
+
+# --------------------------------------------------------------------------- NED <-> ENU
+
+
+def test_ned_enu_vectors():
+    np.testing.assert_array_equal(fr.ned_to_enu([1.0, 2.0, 3.0]), [2.0, 1.0, -3.0])
+    np.testing.assert_array_equal(fr.enu_to_ned([2.0, 1.0, -3.0]), [1.0, 2.0, 3.0])
+    rows = np.arange(12.0).reshape(4, 3)
+    np.testing.assert_array_equal(fr.enu_to_ned(fr.ned_to_enu(rows)), rows)
+    np.testing.assert_array_equal(fr.ned_to_enu(rows), rows @ fr.R_NED_TO_ENU.T)
+    np.testing.assert_array_equal(fr.flu_to_frd(fr.frd_to_flu([1.0, 2.0, 3.0])), [1, 2, 3])
+    assert np.linalg.det(fr.R_NED_TO_ENU) == pytest.approx(1.0)
+
+
+def test_ned_enu_yaw():
+    assert fr.yaw_ned_to_enu(0.0) == pytest.approx(math.pi / 2)  # facing north
+    assert fr.yaw_ned_to_enu(math.pi / 2) == 0.0  # facing east
+    assert fr.yaw_ned_to_enu(math.pi) == pytest.approx(1.5 * math.pi)  # south
+    assert fr.yaw_ned_to_enu(-math.pi / 2) == pytest.approx(math.pi)  # west
+    assert fr.yaw_enu_to_ned(math.pi / 2) == pytest.approx(0.0)
+    assert fr.yaw_enu_to_ned(0.0) == pytest.approx(math.pi / 2)
+
+
+@given(angles)
+def test_ned_enu_yaw_round_trip(yaw):
+    back = fr.yaw_enu_to_ned(fr.yaw_ned_to_enu(yaw))
+    assert 0.0 <= back < TWO_PI and 0.0 <= fr.yaw_ned_to_enu(yaw) < TWO_PI
+    assert fr.angle_diff(back, yaw) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_level_north_facing_px4_attitude():
+    q_enu = fr.quat_ned_frd_to_enu_flu([1.0, 0.0, 0.0, 0.0])  # PX4: level, facing north
+    np.testing.assert_allclose(fr.quat_rotate(q_enu, E1), E2, atol=1e-15)  # nose north
+    np.testing.assert_allclose(fr.quat_rotate(q_enu, E2), -E1, atol=1e-15)  # left = west
+    np.testing.assert_allclose(fr.thrust_axis_world(q_enu), E3, atol=1e-15)
+    assert fr.yaw_from_quat(q_enu) == pytest.approx(math.pi / 2)
+
+
+def test_pitched_up_frd_attitude_maps_to_flu():
+    theta = math.radians(20)
+    q_ned = quat_axis_angle(E2, theta)  # FRD pitch +20 deg: nose up, facing north
+    nose_ned = fr.quat_rotate(q_ned, E1)
+    assert nose_ned[2] < 0  # NED z down: nose is up
+    q_enu = fr.quat_ned_frd_to_enu_flu(q_ned)
+    np.testing.assert_allclose(fr.quat_rotate(q_enu, E1),
+                               [0.0, math.cos(theta), math.sin(theta)], atol=1e-15)
+    np.testing.assert_allclose(fr.quat_rotate(q_enu, E2), [-1.0, 0.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(fr.quat_rotate(q_enu, E3),
+                               [0.0, -math.sin(theta), math.cos(theta)], atol=1e-15)
+    r, p = fr.roll_pitch_from_quat(q_enu)
+    assert p == pytest.approx(-theta) and r == pytest.approx(0.0, abs=1e-12)  # FLU: up < 0
+    assert fr.yaw_from_quat(q_enu) == pytest.approx(math.pi / 2)
+
+
+@given(unit_quats(), st.floats(-5, 5), st.floats(-5, 5), st.floats(-5, 5))
+def test_attitude_conversion_consistent_with_vector_conversion(q_ned, x, y, z):
+    v_flu = np.array([x, y, z])
+    q_enu = fr.quat_ned_frd_to_enu_flu(q_ned)
+    assert np.linalg.norm(q_enu) == pytest.approx(1.0)
+    expected = fr.ned_to_enu(fr.quat_rotate(q_ned, fr.flu_to_frd(v_flu)))
+    np.testing.assert_allclose(fr.quat_rotate(q_enu, v_flu), expected, atol=1e-12)
+    np.testing.assert_allclose(fr.quat_enu_flu_to_ned_frd(q_enu), q_ned, atol=1e-15)
+    np.testing.assert_allclose(fr.quat_ned_frd_to_enu_flu(fr.quat_enu_flu_to_ned_frd(q_ned)),
+                               q_ned, atol=1e-15)
+
+
+@given(st.floats(-math.pi, math.pi), st.floats(-1.2, 1.2), st.floats(-1.2, 1.2))
+def test_attitude_conversion_heading_matches_yaw_conversion(yaw_ned, pitch, roll):
+    q_ned = quat_zyx(yaw_ned, pitch, roll)  # PX4 Euler in NED/FRD
+    q_enu = fr.quat_ned_frd_to_enu_flu(q_ned)
+    want = fr.yaw_ned_to_enu(fr.yaw_from_quat(q_ned))
+    assert fr.angle_diff(fr.yaw_from_quat(q_enu), want) == pytest.approx(0.0, abs=1e-9)
+    r_n, p_n = fr.roll_pitch_from_quat(q_ned)
+    r_e, p_e = fr.roll_pitch_from_quat(q_enu)
+    assert fr.tilt_from_quat(q_enu) == pytest.approx(
+        math.acos(math.cos(r_n) * math.cos(p_n)), abs=1e-9
+    )
+    assert abs(math.cos(r_e) * math.cos(p_e)) == pytest.approx(
+        abs(math.cos(r_n) * math.cos(p_n)), abs=1e-9
+    )
