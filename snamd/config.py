@@ -121,8 +121,10 @@ class WrenchConfig:
     odom_sigma_n: float = num(0.35, 1e-3, 20.0, "odometry residual noise, per axis")
     arm_sigma_n: float = num(0.08, 1e-4, 20.0, "arm-spring force noise along its direction")
     arm_perp_sigma_n: float = num(0.8, 1e-4, 20.0, "arm-spring force across its direction")
-    direction_min_n: float = num(0.6, 0.0, 20.0, "fused force that defines the contact direction")
     process_sigma_n_s: float = num(20.0, 1e-3, 1000.0, "random-walk rate of the force")
+    arm_free_sigma_n: float = num(0.3, 1e-4, 20.0, "healthy, unbent arms: no force on guards")
+    contact_friction: float = num(0.2, 0.0, 2.0, "expected guard/obstacle Coulomb coefficient "
+                                  "(acrylic ~0.2); its moment is in the arm model")
     arm_deadband_deg: float = num(1.0, 0.0, 10.0, "bend below this is no contact")
     arm_timeout_s: float = num(0.2, 0.01, 5.0, "arm sample older than this is stale")
 
@@ -133,10 +135,15 @@ class ControlConfig:
 
     yaw_adm_wn_rad_s: float = num(10.0, 0.1, 100.0, "critically damped, eq 3.7")
     yaw_adm_zeta: float = num(1.0, 0.1, 5.0)
-    contact_adm_m: float = num(1.0, 0.01, 100.0, "eq 3.9 M")
-    contact_adm_d: float = num(24.5, 0.0, 1000.0, "eq 3.9 D")
-    contact_adm_k: float = num(24.5, 0.0, 1000.0, "eq 3.9 K")
-    contact_adm_max_m: float = num(0.1, 0.0, 1.0, "clamp of the admittance offset")
+    # eq 3.9. The lab's m = 1, d = k = 24.5 (thesis profile) settle in ~5 s and, against
+    # PX4's soft position loop (about 2 N per metre of setpoint error: MPC_XY_P 0.95 x
+    # MPC_XY_VEL_P_ACC 1.8 x 1.2 kg), leave the force to PX4's slow velocity integrator.
+    # Ours: a soft spring so the offset grows to what PX4 needs, time constant ~0.7 s.
+    contact_adm_m: float = num(0.5, 0.01, 100.0, "eq 3.9 M")
+    contact_adm_d: float = num(3.0, 0.0, 1000.0, "eq 3.9 D")
+    contact_adm_k: float = num(2.0, 0.0, 1000.0, "eq 3.9 K")
+    contact_adm_max_m: float = num(0.25, 0.0, 1.0, "clamp of the admittance offset")
+    force_feedforward: bool = True   # f_des as PX4 acceleration feed-forward (thesis: no)
     advance: str = choice("carrot", ("carrot", "frontier"),
                           "frontier = thesis: setpoint d_step ahead; carrot = moves at a speed")
     turning_mode: str = choice("round", ("round", "hold"),
@@ -166,6 +173,8 @@ class MissionConfig:
 class MappingConfig:
     mapper: str = choice("contact", ("contact", "block"))
     grid_m: float = num(0.01, 0.001, 1.0, "ContactMapper de-duplication grid")
+    min_guard_force_n: float = num(0.35, 0.0, 50.0, "ContactMapper: a guard maps above this "
+                                   "(5 sigma of a 0.3 deg arm IMU)")
     height_m: float = num(0.0, -100.0, 100.0, "z written for planar map points (0 = vehicle z)")
     block_points: int = num(10000, 1, 1000000, "BlockMapper obstacle block")
     corner_block_points: int = num(30000, 1, 1000000, "BlockMapper corner block")
@@ -191,7 +200,8 @@ PROFILES: dict[str, dict[str, Any]] = {
         "filters": {"wrench_filter": "moving_average"},
         "wrench": {"source": "odometry"},
         "thresholds": {"f_release_n": 1.5, "turn_max_deg": 180.0},
-        "control": {"advance": "frontier", "turning_mode": "hold"},
+        "control": {"advance": "frontier", "turning_mode": "hold", "contact_adm_m": 1.0,
+                    "contact_adm_d": 24.5, "contact_adm_k": 24.5, "force_feedforward": False},
         "mission": {"recover_enabled": False, "loop_closure_enabled": False},
         "mapping": {"mapper": "block"},
     },

@@ -225,9 +225,12 @@ class ContactAdmittance:
             self.clamped = True
         return self._adm.x
 
-    def reset(self) -> None:
-        """Zero offset at rest (on entering or leaving contact)."""
-        self._adm.reset(0.0, 0.0)
+    def reset(self, offset_m: float = 0.0) -> None:
+        """At rest at ``offset_m`` (clamped): on entering or leaving contact, the caller
+        passes the offset the previous setpoint already had, so the setpoint does not jump
+        (bumpless transfer)."""
+        lim = self.max_offset_m
+        self._adm.reset(min(max(_finite("offset_m", offset_m), -lim), lim), 0.0)
         self.clamped = False
 
     @property

@@ -87,7 +87,10 @@ class Core:
         f_filt = np.asarray(self.wrench_filter.update(f_body), float)
         yaw_rate_f = float(np.asarray(self.yaw_rate_filter.update(odom.yaw_rate_rad_s)).ravel()[0])
 
-        out = self.fsm.step(FsmInput(t_s, dt, pos[:2], yaw, yaw_rate_f, f_filt))
+        guards = arm_f.in_contact if arm_f is not None and arm_f.n_ok == self.geom.n_arms \
+            else None
+        out = self.fsm.step(FsmInput(t_s, dt, pos[:2], yaw, yaw_rate_f, f_filt, guards,
+                                     None if arm_f is None else arm_f.bend_rad))
         events += out.events
 
         # mapping hysteresis (lab code: on above f_map, off when both components < f_map_stop)
@@ -104,8 +107,12 @@ class Core:
             events.append("mapping on" if self.mapping_on else "mapping off")
 
         new_pts = _EMPTY
-        contact_state = out.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
-        if self.mapping_on and contact_state:
+        # the contact mapper maps the faces in Traversal: while pivoting on a corner the
+        # touching rim point is the corner itself, already mapped as the face's last point
+        # (and the axis-aligned normal of the arm model does not hold while the guard rolls)
+        map_states = (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING) \
+            if self.cfg.mapping.mapper == "block" else (State.TACTILE_TRAVERSAL,)
+        if self.mapping_on and out.state in map_states:
             cn = AXES[out.contact_normal] if out.contact_normal else None
             pcn = AXES[out.prev_contact_normal] if out.prev_contact_normal else None
             guard_f = arm_f.guard_f_body_n if arm_f is not None and arm_f.n_ok > 0 else None
@@ -113,11 +120,15 @@ class Core:
             new_pts = self.mapper.update(
                 pos_enu_m=pos, yaw_rad=yaw, f_body_n=f_filt, guard_f_body_n=guard_f,
                 bend_rad=bends, contact_normal_body=cn, corner=out.corner,
-                prev_contact_normal_body=pcn)
+                prev_contact_normal_body=pcn,
+                move_dir_body=AXES[out.move_dir] if out.move_dir else None,
+                face_id=out.face_id)
             self.points_total += len(new_pts)
 
         sp = Setpoint((float(out.setpoint_xy_m[0]), float(out.setpoint_xy_m[1]),
-                       float(self.z_hold)), wrap_2pi(out.yaw_sp_rad))
+                       float(self.z_hold)), wrap_2pi(out.yaw_sp_rad),
+                      (float(out.acc_ff_xy_m_s2[0]), float(out.acc_ff_xy_m_s2[1]), 0.0),
+                      (float(out.vel_ff_xy_m_s[0]), float(out.vel_ff_xy_m_s[1]), 0.0))
         self.last_setpoint = sp
         cn_vec = tuple(AXES[out.contact_normal]) if out.contact_normal else None
         lam_vec = tuple(AXES[out.move_dir]) if out.move_dir else None

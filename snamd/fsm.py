@@ -91,6 +91,8 @@ class FsmInput:
     yaw_rad: float
     yaw_rate_rad_s: float         # filtered
     f_body_n: np.ndarray          # filtered, what the state machine reacts to
+    guard_contact: np.ndarray | None = None   # per guard, from the arm springs (None: rigid)
+    bend_rad: np.ndarray | None = None        # per arm, minus neutral (NaN: missing)
 
 
 @dataclass
@@ -100,7 +102,10 @@ class FsmOutput:
     state: State
     contact_normal: str | None
     move_dir: str | None
+    acc_ff_xy_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(2))  # world
+    vel_ff_xy_m_s: np.ndarray = field(default_factory=lambda: np.zeros(2))   # world
     corner: bool = False                   # lambda changed this tick (BlockMapper)
+    face_id: int = 0                       # a new face: new traversal or a new C_n
     prev_contact_normal: str | None = None
     events: list[str] = field(default_factory=list)
     end_reason: EndReason | None = None
@@ -132,13 +137,20 @@ class SnamFsm:
         self.carrot_s = 0.0
         self.sp_xy = np.zeros(2)
         self.yaw_sp = 0.0
+        self.acc_ff = np.zeros(2)
+        self.vel_ff = np.zeros(2)
         # traversal / turning
         self.lost_s = 0.0
         self.turn_sign = -1.0
         self.turned_rad = 0.0
         self.turn_yaw = 0.0
-        self.lam_carrot = 0.0
-        self._lead_pos: np.ndarray | None = None
+        self._reset_traversal(0.0)
+        self._pivot_w = np.zeros(2)
+        self._pivot_rb = np.zeros(2)
+        self._pivot_yaw0 = 0.0
+        self._pivot_guard = 0
+        self._yaw_target = 0.0
+        self._yaw_int = 0.0
         # progress, recover, loop closure
         self.visited: set[tuple[int, int]] = set()
         self.no_progress_s = 0.0
@@ -177,12 +189,11 @@ class SnamFsm:
         if self.cn != cn:
             events.append(f"contact normal {cn}, move direction {MOVE_DIRECTION[cn]}")
         self.cn, self.lam = cn, MOVE_DIRECTION[cn]
-        self.lost_s = 0.0
-        self.lam_carrot = 0.0
-        self._lead_pos = None
+        self._reset_traversal(t)
         self._enter(State.TACTILE_TRAVERSAL, t, events, why)
 
     def _start_turning(self, t: float, sign: float, events: list[str], why: str) -> None:
+        self._press_s = 0.0
         self.turn_sign = sign
         self.turned_rad = 0.0
         self.turn_yaw = self.yaw_adm.value_unwrapped
@@ -260,6 +271,8 @@ class SnamFsm:
         th = self.th
         corner = False
         prev_cn = self.cn
+        self.acc_ff = np.zeros(2)
+        self.vel_ff = np.zeros(2)
         yaw_des = self.yaw_adm.step(inp.yaw_rad, dt)
         rot = rot_body_to_world(inp.yaw_rad)
         in_contact_state = self.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
@@ -282,8 +295,8 @@ class SnamFsm:
                 if self.first_contact_xy is None:
                     self.first_contact_xy = pos.copy()
                     events.append(f"first contact at ({pos[0]:.3f}, {pos[1]:.3f})")
-                self.contact_adm.reset()
                 self._start_traversal(inp.t_s, cn, events, "force above f_0")
+                self._bumpless(pos, rot)
             else:
                 s_proj = float((pos - self.line_origin) @ self.line_dir)
                 if self.frontier_advance:
@@ -293,6 +306,7 @@ class SnamFsm:
                                         s_proj + th.d_step_m)
                     self.carrot_s = max(self.carrot_s, s_proj)
                     s = self.carrot_s
+                    self.vel_ff = self.ctl.explore_speed_m_s * self.line_dir
                 self.sp_xy = self.line_origin + s * self.line_dir
                 self.yaw_sp = yaw_des
 
@@ -321,16 +335,45 @@ class SnamFsm:
         if self.state != State.DONE:
             self.sp_xy = frontier_bound(self.sp_xy, pos, th.d_step_m, inp.yaw_rad)
         return FsmOutput(self.sp_xy.copy(), wrap_2pi(self.yaw_sp), self.state, self.cn,
-                         self.lam, corner, prev_cn, events, self.end_reason)
+                         self.lam, self.acc_ff.copy(), self.vel_ff.copy(), corner,
+                         self.face_id, prev_cn, events,
+                         self.end_reason)
 
     # ------------------------------------------------------------------ states
+    def _leading_guard(self) -> int:
+        """The guard on the C_n side furthest along lambda."""
+        c = self.geom.guard_centres_body_m()
+        side = c @ AXES[self.cn] > 0
+        return int(np.argmax(np.where(side, c @ AXES[self.lam], -np.inf)))
+
+    def _trailing_guard(self) -> int:
+        """The guard on the C_n side furthest against lambda (the pivot at an outer corner)."""
+        c = self.geom.guard_centres_body_m()
+        side = c @ AXES[self.cn] > 0
+        return int(np.argmax(np.where(side, -(c @ AXES[self.lam]), -np.inf)))
+
+    def _bumpless(self, pos: np.ndarray, rot: np.ndarray) -> None:
+        """Start the interaction controller at the offset the last setpoint had along C_n."""
+        lead = float((self.sp_xy - pos) @ (rot @ AXES[self.cn]))
+        self.contact_adm.reset(max(lead, 0.0))
+
     def _contact_setpoint(self, pos: np.ndarray, rot: np.ndarray, f: np.ndarray,
-                          along_lam_m: float, dt: float) -> None:
+                          along_lam_m: float, dt: float, speed: float = 0.0) -> None:
         cn_b = AXES[self.cn]
         f_n = -float(f @ cn_b)             # pressing force, positive in contact
         x_adm = self.contact_adm.step(self.th.f_des_n, f_n, dt)
         delta_b = along_lam_m * AXES[self.lam] + x_adm * cn_b
         self.sp_xy = pos + rot @ delta_b
+        if not self.frontier_advance:
+            self.vel_ff = speed * (rot @ AXES[self.lam])
+        if self.ctl.force_feedforward:
+            # push f_des into the wall directly and cancel the expected sliding friction;
+            # fade both out as the contact goes, so a lost wall does not fling the vehicle
+            share = min(max(f_n / max(self.th.f_release_n, 1e-6), 0.0), 1.0)
+            m = self.cfg.vehicle.mass_kg
+            friction = self.cfg.wrench.contact_friction * max(f_n, 0.0) if speed > 0 else 0.0
+            self.acc_ff = share * ((self.th.f_des_n / m) * (rot @ cn_b)
+                                   + (friction / m) * (rot @ AXES[self.lam]))
 
     def _lambda_advance(self, speed: float, dt: float, pos: np.ndarray,
                         rot: np.ndarray) -> float:
@@ -358,26 +401,161 @@ class SnamFsm:
                                                         or new_cn == self.lam):
             events.append(f"contact normal {self.cn} -> {new_cn} (concave corner)")
             self.cn, self.lam = new_cn, MOVE_DIRECTION[new_cn]
-            self.lam_carrot = 0.0
-            self._lead_pos = None
-            self.contact_adm.reset()
-            self.lost_s = 0.0
+            self._reset_traversal(inp.t_s)
+            self._bumpless(pos, rot)
         f_n = -float(f @ AXES[self.cn])
-        self.lost_s = self.lost_s + inp.dt_s if f_n < th.f_release_n else 0.0
-        yaw_rate_hit = abs(inp.yaw_rate_rad_s) > th.yaw_rate_turn_rad_s
+        in_contact = f_n >= th.f_release_n
+        self.lost_s = 0.0 if in_contact else self.lost_s + inp.dt_s
         settled = inp.t_s - self.t_state >= th.contact_settle_s
         if self.thesis_turning:
-            if yaw_rate_hit:
+            if abs(inp.yaw_rate_rad_s) > th.yaw_rate_turn_rad_s:
                 self._start_turning(inp.t_s, math.copysign(1.0, inp.yaw_rate_rad_s), events,
                                     "yaw rate above psi_dot_0")
                 return
-        elif settled and (yaw_rate_hit or self.lost_s >= th.contact_lost_s):
-            self._start_turning(inp.t_s, -1.0, events,
-                                "yaw rate above psi_dot_0" if yaw_rate_hit else "wall ended")
-            return
+        else:
+            gc = inp.guard_contact
+            if gc is not None:
+                # with arm sensors: the face ends where the leading guard leaves it
+                lead = self._leading_guard()
+                if gc[lead]:
+                    self._lead_touched, self._lead_lost_s = True, 0.0
+                    self._edge_w = self._edge_from_lead(pos, rot, lead, inp.bend_rad, settled)
+                elif self._lead_touched:
+                    self._lead_lost_s += inp.dt_s
+                ended = self._lead_touched and self._lead_lost_s >= th.contact_lost_s
+            else:
+                # rigid: the face ends when the last guard (the trailing one) leaves it
+                if in_contact:
+                    self._edge_w = pos + rot @ self._rim_point_body(self._trailing_guard())
+                ended = self.lost_s >= th.contact_lost_s
+            if settled and ended and self._edge_w is not None:
+                self._start_pivot(inp, pos, events)
+                return
         adv = self._lambda_advance(self.ctl.traverse_speed_m_s, inp.dt_s, pos, rot)
-        self._contact_setpoint(pos, rot, f, adv, inp.dt_s)
-        self.yaw_sp = yaw_des
+        self._contact_setpoint(pos, rot, f, adv, inp.dt_s, self.ctl.traverse_speed_m_s)
+        if self.thesis_turning or not settled:
+            self.yaw_sp = yaw_des          # compliant: conform to the wall (two-point contact)
+            self._yaw_hold = None
+        else:
+            self.yaw_sp = self._aligned_yaw(inp, pos, in_contact)
+
+    def _reset_traversal(self, t: float) -> None:
+        self.face_id = getattr(self, "face_id", -1) + 1
+        self.lost_s = 0.0
+        self.lam_carrot = 0.0
+        self._lead_pos = None
+        self._yaw_hold: float | None = None
+        self._path: list[tuple[float, float]] = []
+        self._edge_w: np.ndarray | None = None
+        self._face_n: float | None = None
+        self._lead_touched = False
+        self._lead_lost_s = 0.0
+        self.t_state = t
+
+    def _edge_from_lead(self, pos: np.ndarray, rot: np.ndarray, lead: int,
+                        bend_rad: np.ndarray | None, settled: bool) -> np.ndarray:
+        """Where the face ends, if it ends now: the point of the face line at one guard
+        radius from the leading guard's centre, on the side it came from.
+
+        A guard's spring unloads as the guard passes the edge, so the guard follows the
+        edge round for a few centimetres before it lets go; its rim point along C_n is then
+        beyond the edge, but its centre stays one radius from the edge itself. The face
+        line is learnt while the leading guard slides on it (settled traversal).
+        """
+        g = self.geom
+        b = None if bend_rad is None else np.nan_to_num(bend_rad)
+        c_w = pos + rot @ g.guard_centres_body_m(b)[lead]
+        # the face's own frame: the held yaw (the body itself may be deflected)
+        rot_f = rot_body_to_world(self._yaw_hold) if self._yaw_hold is not None else rot
+        cn_w, lam_w = rot_f @ AXES[self.cn], rot_f @ AXES[self.lam]
+        rim_n = float(c_w @ cn_w) + g.guard_radius_m
+        if settled:
+            self._face_n = rim_n if self._face_n is None else \
+                self._face_n + 0.05 * (min(rim_n, self._face_n + 0.002) - self._face_n)
+        face_n = self._face_n if self._face_n is not None else rim_n
+        depth = min(max(face_n - float(c_w @ cn_w), 0.0), g.guard_radius_m)
+        back = math.sqrt(max(g.guard_radius_m**2 - depth**2, 0.0))
+        s_edge = float(c_w @ lam_w) - back
+        return s_edge * lam_w + face_n * cn_w
+
+    def _rim_point_body(self, guard: int) -> np.ndarray:
+        """Where guard ``guard`` touches an obstacle on the C_n side (body frame, at rest)."""
+        return self.geom.guard_centres_body_m()[guard] + self.geom.guard_radius_m * AXES[self.cn]
+
+    def _aligned_yaw(self, inp: FsmInput, pos: np.ndarray, in_contact: bool) -> float:
+        """snamd's traversal yaw: held, and turned only by the wall's measured direction.
+
+        A compliant yaw spins the vehicle about its centre as soon as the leading guard rolls
+        off the end of a wall, so both guards straddle the corner. Held, the vehicle slides
+        on until the trailing guard reaches the corner and the pivot happens about it. A wall
+        that is not square to the body shows in the path: in steady contact the centre keeps
+        a fixed distance from the wall, so its drift towards C_n per metre along lambda is
+        the tangent of the misalignment; the yaw is turned by that angle, slowly.
+        """
+        if self._yaw_hold is None:
+            self._yaw_hold = self.yaw_adm.value_unwrapped
+            self._yaw_target = self._yaw_hold
+            self._yaw_int = 0.0
+            self._path = []
+        rot_h = rot_body_to_world(self._yaw_hold)
+        lam_w, cn_w = rot_h @ AXES[self.lam], rot_h @ AXES[self.cn]
+        if in_contact:
+            self._path.append((float(pos @ lam_w), float(pos @ cn_w)))
+        if len(self._path) >= 10:
+            sv = np.asarray(self._path)
+            span = sv[:, 0].max() - sv[:, 0].min()
+            if span >= self.ALIGN_SPAN_M:
+                slope = np.polyfit(sv[:, 0] - sv[0, 0], sv[:, 1], 1)[0]
+                alpha = math.atan(float(slope))
+                if abs(alpha) > math.radians(1.0):
+                    self._yaw_target = self._yaw_hold - alpha
+                self._path = []
+        step = self.ALIGN_RATE_RAD_S * inp.dt_s
+        self._yaw_hold += min(max(self._yaw_target - self._yaw_hold, -step), step)
+        # keep the admittance's state on the held yaw so a later release is smooth
+        self.yaw_adm.offset(angle_diff(self._yaw_hold, self.yaw_adm.value_unwrapped))
+        # a single guard's contact moment deflects the autopilot's soft yaw loop (~0.5 Nm
+        # per rad on PX4-like gains): an integral on the yaw error takes the deflection out
+        err = angle_diff(wrap_2pi(self._yaw_hold), inp.yaw_rad)
+        lim = math.radians(30.0)
+        self._yaw_int = min(max(self._yaw_int + self.YAW_I_PER_S * err * inp.dt_s, -lim), lim)
+        return self._yaw_hold + self._yaw_int
+
+    YAW_I_PER_S = 2.0
+    ALIGN_SPAN_M = 0.15
+    ALIGN_RATE_RAD_S = 0.15
+
+    def _start_pivot(self, inp: FsmInput, pos: np.ndarray, events: list[str]) -> None:
+        """The face ended: pivot clockwise about its edge, where the guard last touched.
+
+        With arm sensors the edge is where the leading guard left the face: pivoting about
+        it swings the trailing guard away from the old face and lays the leading guard on
+        the next face at the edge. Rigid, it is where the trailing guard left it.
+        """
+        # start from the measured yaw (unwrapped next to the admittance's state)
+        yaw0 = self.yaw_adm.value_unwrapped + angle_diff(inp.yaw_rad, self.yaw_adm.value_unwrapped)
+        self.yaw_adm.offset(yaw0 - self.yaw_adm.value_unwrapped)
+        rot0 = rot_body_to_world(yaw0)
+        p = self._edge_w
+        self._pivot_w = p
+        # the centre relative to the edge, in the body frame, as it is now (the pivot guard
+        # may already have rolled some way round the edge: any rim point can be the pivot),
+        # pressed 1 cm further onto the edge
+        guard = self._leading_guard() if inp.guard_contact is not None \
+            else self._trailing_guard()
+        c_w = pos + rot0 @ self.geom.guard_centres_body_m()[guard]
+        to_edge = p - c_w
+        n = float(np.linalg.norm(to_edge))
+        press = to_edge / n * self.PIVOT_PRESS_M if n > 1e-6 else np.zeros(2)
+        self._pivot_rb = rot0.T @ (pos + press - p)
+        self._pivot_guard = guard
+        self._pivot_yaw0 = yaw0
+        events.append(f"wall ended: pivot about ({p[0]:.3f}, {p[1]:.3f})")
+        self._start_turning(inp.t_s, -1.0, events, "wall ended")
+
+    PIVOT_PRESS_M = 0.01
+    PIVOT_PUSH_N = 0.6
+    YAW_BLOCKED_RAD = math.radians(8.0)
 
     def _turn(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
               dt: float, events: list[str]) -> None:
@@ -391,23 +569,41 @@ class SnamFsm:
         if self.thesis_turning:
             cn = contact_normal_from_force(f, th.f_turn_contact_n)
             if cn is not None:
-                self.contact_adm.reset()
                 self._start_traversal(inp.t_s, cn, events, "force above f_psi0")
+                self._bumpless(pos, rot)
             elif self.turned_rad >= math.radians(th.turn_max_deg):
                 self._start_traversal(inp.t_s, self.cn or "+X", events, "turn limit")
             # position held (x_sp(k) = x_sp(k-1))
             return
         f_n = -float(f @ AXES[self.cn])
-        if f_n > th.f_turn_contact_n and self.turned_rad >= math.radians(th.turn_min_deg):
-            self._start_traversal(inp.t_s, self.cn, events, "force above f_psi0")
-            return
+        if self.turned_rad >= math.radians(th.turn_min_deg):
+            # the next face stops the rotation about the edge (the body lags the commanded
+            # yaw), or presses the guard harder than the pivot does
+            blocked = angle_diff(inp.yaw_rad, self.turn_yaw) > self.YAW_BLOCKED_RAD
+            self._press_s = self._press_s + dt if f_n > th.f_turn_contact_n else 0.0
+            if blocked or self._press_s >= 0.3:
+                self._start_traversal(inp.t_s, self.cn, events,
+                                      "next face: yaw blocked" if blocked else
+                                      "next face: force above f_psi0")
+                self._bumpless(pos, rot)
+                return
         if self.turned_rad >= math.radians(th.turn_max_deg):
             self._start_recover(inp.t_s, pos, inp.yaw_rad, events,
                                 f"turned {th.turn_max_deg:g} deg without contact")
             return
-        pivot_speed = th.turn_rate_rad_s * self.geom.half_extent_m()
-        adv = self._lambda_advance(pivot_speed, dt, pos, rot)
-        self._contact_setpoint(pos, rot, f, adv, dt)
+        # the pivot: the centre orbits the corner so the trailing guard stays on it
+        rot_sp = rot_body_to_world(self.turn_yaw)
+        arm = rot_sp @ self._pivot_rb
+        self.sp_xy = self._pivot_w + arm
+        rate = self.turn_sign * th.turn_rate_rad_s
+        self.vel_ff = rate * np.array([-arm[1], arm[0]])
+        if self.ctl.force_feedforward:
+            # keep the pivot guard on the edge: push from its centre towards the edge, gently
+            c_w = pos + rot @ self.geom.guard_centres_body_m()[self._pivot_guard]
+            d = self._pivot_w - c_w
+            n = float(np.linalg.norm(d))
+            if n > 1e-6:
+                self.acc_ff = (self.PIVOT_PUSH_N / self.cfg.vehicle.mass_kg) * d / n
 
     def _recover(self, inp: FsmInput, pos: np.ndarray, events: list[str]) -> None:
         cn_w, lam_w = self.good_cn_world, self.good_lam_world

@@ -32,7 +32,9 @@ class Mapper(Protocol):
     def update(self, *, pos_enu_m: np.ndarray, yaw_rad: float, f_body_n: np.ndarray,
                guard_f_body_n: np.ndarray | None, bend_rad: np.ndarray | None,
                contact_normal_body: np.ndarray | None, corner: bool,
-               prev_contact_normal_body: np.ndarray | None) -> np.ndarray:
+               prev_contact_normal_body: np.ndarray | None,
+               move_dir_body: np.ndarray | None = None, face_id: int | None = None
+               ) -> np.ndarray:
         """New map points (N, 3) for this tick."""
         ...
 
@@ -46,46 +48,88 @@ def _to_world(pos: np.ndarray, yaw: float, pts_b: np.ndarray) -> np.ndarray:
 
 
 class ContactMapper:
+    """Contact points on the guard rims, de-duplicated; see the module docstring.
+
+    One physical filter on top, for the *end of a face*: a guard's spring unloads as its
+    guard passes the edge where a face ends, and the guard follows the edge round for a
+    few centimetres (for a bend theta the centre travels up to
+    ``sqrt(r_g**2 - (r_g - L theta)**2)``, about 3.5 cm at 1.25 N) while the arm model,
+    which takes the normal along C_n, puts the point on the rim beyond the edge. So a
+    guard's points are held back until the same guard has touched again
+    ``CONFIRM_M`` further along lambda (the face goes on), and dropped if it leaves the
+    face first. At a concave corner (a new wall ahead) the held points are confirmed: the
+    face did reach the new wall. The face ends are thus slightly short, never long, so
+    the map's outline does not grow past the obstacle's.
+    """
+
+    CONFIRM_M = 0.05
+
     def __init__(self, geom: VehicleGeometry, cfg: MappingConfig, min_force_n: float = 0.3):
         self.geom = geom
         self.cfg = cfg
         self.min_force_n = min_force_n
         self.cells: set[tuple[int, int]] = set()
+        self._face: int | None = None
+        self._pending: dict[int, list[tuple[float, np.ndarray]]] = {}
 
     def contact_points_body(self, f_body_n: np.ndarray, guard_f_body_n: np.ndarray | None,
-                            bend_rad: np.ndarray | None) -> np.ndarray:
-        """(K, 2) contact points on the guard rims, body frame."""
+                            bend_rad: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """(guard indices (K,), contact points (K, 2)) on the guard rims, body frame."""
         g = self.geom
         bends = None if bend_rad is None else np.where(np.isfinite(bend_rad), bend_rad, 0.0)
         centres = g.guard_centres_body_m(bends)
-        pts = []
-        if guard_f_body_n is not None and np.any(np.linalg.norm(guard_f_body_n, axis=1) > 0):
+        if guard_f_body_n is not None:
+            idx, pts = [], []
             for i, fi in enumerate(guard_f_body_n):
                 n = float(np.linalg.norm(fi))
-                if n > 1e-9:
+                if n >= max(self.cfg.min_guard_force_n, 1e-9):
+                    idx.append(i)
                     pts.append(centres[i] - g.guard_radius_m * fi / n)
-            return np.asarray(pts).reshape(-1, 2)
+            return np.asarray(idx, int), np.asarray(pts).reshape(-1, 2)
         n = float(np.linalg.norm(f_body_n))
         if n < self.min_force_n:
-            return np.zeros((0, 2))
+            return np.zeros(0, int), np.zeros((0, 2))
         u = -np.asarray(f_body_n) / n           # towards the obstacle
         support = centres @ u
-        touching = support >= support.max() - 0.01
-        return centres[touching] + g.guard_radius_m * u
+        touching = np.flatnonzero(support >= support.max() - 0.01)
+        return touching, centres[touching] + g.guard_radius_m * u
 
     def update(self, *, pos_enu_m, yaw_rad, f_body_n, guard_f_body_n, bend_rad,
-               contact_normal_body=None, corner=False, prev_contact_normal_body=None
-               ) -> np.ndarray:
-        pts_b = self.contact_points_body(f_body_n, guard_f_body_n, bend_rad)
-        if len(pts_b) == 0:
-            return np.zeros((0, 3))
+               contact_normal_body=None, corner=False, prev_contact_normal_body=None,
+               move_dir_body=None, face_id=None) -> np.ndarray:
+        idx, pts_b = self.contact_points_body(f_body_n, guard_f_body_n, bend_rad)
         pos = np.asarray(pos_enu_m, float).copy()
         if self.cfg.height_m != 0.0:
             pos[2] = self.cfg.height_m
-        w = _to_world(pos, yaw_rad, pts_b)
+        w = _to_world(pos, yaw_rad, pts_b) if len(pts_b) else np.zeros((0, 3))
+        if move_dir_body is None:
+            return self._dedup(list(w))
+        confirmed: list[np.ndarray] = []
+        if face_id != self._face:
+            if corner:            # concave corner: the old face reached the new wall
+                for lst in self._pending.values():
+                    confirmed += [p for _, p in lst]
+            self._pending = {}
+            self._face = face_id
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        lam_b = np.asarray(move_dir_body, float)
+        lam_w = np.array([c * lam_b[0] - s * lam_b[1], s * lam_b[0] + c * lam_b[1]])
+        touching = set(int(i) for i in idx)
+        for g in list(self._pending):
+            if g not in touching:         # left the face before confirming: edge roll-off
+                del self._pending[g]
+        for g, p in zip(idx, w, strict=True):
+            along = float(p[:2] @ lam_w)
+            lst = self._pending.setdefault(int(g), [])
+            lst.append((along, p))
+            while lst and lst[0][0] <= along - self.CONFIRM_M:
+                confirmed.append(lst.pop(0)[1])
+        return self._dedup(confirmed)
+
+    def _dedup(self, pts: list[np.ndarray]) -> np.ndarray:
         out = []
         grid = self.cfg.grid_m
-        for p in w:
+        for p in pts:
             cell = (int(math.floor(p[0] / grid)), int(math.floor(p[1] / grid)))
             if cell not in self.cells:
                 self.cells.add(cell)
@@ -121,8 +165,8 @@ class BlockMapper:
         self.last_xy: np.ndarray | None = None
 
     def update(self, *, pos_enu_m, yaw_rad, f_body_n, guard_f_body_n, bend_rad,
-               contact_normal_body=None, corner=False, prev_contact_normal_body=None
-               ) -> np.ndarray:
+               contact_normal_body=None, corner=False, prev_contact_normal_body=None,
+               move_dir_body=None, face_id=None) -> np.ndarray:
         if contact_normal_body is None:
             return np.zeros((0, 3))
         pos = np.asarray(pos_enu_m, float).copy()

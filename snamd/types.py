@@ -64,10 +64,21 @@ class ArmAngles:
 
 @dataclass(frozen=True)
 class Setpoint:
-    """Offboard position + yaw setpoint in the world frame; yaw in [0, 2*pi)."""
+    """Offboard position + yaw setpoint in the world frame; yaw in [0, 2*pi).
+
+    ``acc_ff_enu_m_s2`` is the acceleration feed-forward PX4 adds to its velocity loop
+    (SET_POSITION_TARGET_LOCAL_NED's acceleration field): how the interaction controller
+    applies the contact force through a position-controlled multicopter whose position
+    loop alone gives only about 2 N per metre of setpoint error. ``vel_ff_enu_m_s`` is the
+    velocity feed-forward PX4 adds to its position loop's output (the same message's
+    velocity field), so a moving setpoint is tracked without a lag that PX4's velocity
+    integrator would have to wind up to remove.
+    """
 
     pos_enu_m: tuple[float, float, float]
     yaw_rad: float
+    acc_ff_enu_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    vel_ff_enu_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)

@@ -18,12 +18,14 @@ machine turns that into the contact normal ``C_n`` (the body side the obstacle i
    acts through its centre and its moment about the hinge is ``L (t . F)`` (see
    snamd/vehicle.py). The spring therefore measures ``t_i . F_i = k theta_i / L`` exactly:
    the force component along the arm's tangent. To turn that scalar into a vector we need
-   the force direction ``d``: the fused estimate's direction when it is strong enough
-   (``direction_min_n``) and consistent with the bend's sign, otherwise the body axis that
-   pushes that guard inward with the bend's sign (a wall conformed to a body side, which the
-   yaw admittance produces). The measurement is then ``F_i = (k theta_i / L) / (t_i . d) d``,
-   trusted along ``d`` (``arm_sigma_n``) and only loosely across it (``arm_perp_sigma_n``),
-   so the odometry residual keeps the direction honest.
+   the normal direction ``d``: the body axis that pushes that guard inward with the bend's
+   sign. That is exact for a wall conformed to a body side (which the yaw admittance
+   produces: two-point contact) and while pivoting on a corner (a rigid rotation about the
+   rim point keeps the normal fixed in the body). Using the fused force's direction instead
+   was tried and is unstable: the friction it contains tilts the next tick's normal further.
+   The measurement is then ``F_i = (k theta_i / L) / (t_i . d) d`` plus sliding friction (see
+   :func:`arm_spring_forces`), trusted along ``d`` (``arm_sigma_n``) and only loosely across
+   it (``arm_perp_sigma_n``), so the odometry residual keeps oblique contacts honest.
 
 3. **Fusion**: a Kalman filter (filterpy) on the world-frame force (a random walk whose rate
    is ``process_sigma_n_s``; the world frame because a wall's force does not turn when the
@@ -73,16 +75,31 @@ def arm_bends_rad(geom: VehicleGeometry, arms: ArmAngles | None, t_s: float,
     return out
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> float:
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
 def arm_spring_forces(geom: VehicleGeometry, bend_rad: np.ndarray, cfg: WrenchConfig,
-                      prior_dir_body: np.ndarray | None = None) -> ArmForces:
-    """Contact force on each guard from its spring bend (see module doc, item 2)."""
+                      vel_body_m_s: np.ndarray | None = None,
+                      yaw_rate_rad_s: float = 0.0) -> ArmForces:
+    """Contact force on each guard from its spring bend (see module doc, item 2).
+
+    Sliding adds Coulomb friction ``-mu N s`` at the rim point ``p = c - r_g d`` (``s``:
+    the rim point's sliding direction across ``d``), whose moment about the hinge is not
+    ``L t.F``. The spring balances ``(p - h) x N (d - mu s)``, which is solved for ``N``;
+    the guard's force is then ``N (d - mu s)``. Without sliding (or mu = 0) it reduces to
+    ``(k theta / L) / (t . d) d``.
+    """
     n = geom.n_arms
     guard_f = np.zeros((n, 2))
     in_contact = np.zeros(n, dtype=bool)
     ok = np.isfinite(bend_rad)
-    tangents = geom.arm_tangents_body(np.where(ok, bend_rad, 0.0))
-    centres = geom.guard_centres_body_m(np.where(ok, bend_rad, 0.0))
+    b0 = np.where(ok, bend_rad, 0.0)
+    tangents = geom.arm_tangents_body(b0)
+    centres = geom.guard_centres_body_m(b0)
     deadband = math.radians(cfg.arm_deadband_deg)
+    mu = cfg.contact_friction
+    v = np.zeros(2) if vel_body_m_s is None else np.asarray(vel_body_m_s, float)
     cov = np.zeros((2, 2))
     for i in range(n):
         th = bend_rad[i]
@@ -90,26 +107,35 @@ def arm_spring_forces(geom: VehicleGeometry, bend_rad: np.ndarray, cfg: WrenchCo
             continue
         z = geom.stiffness_nm_rad * th / geom.lever_m      # t . F  [N]
         t = tangents[i]
+        # the normal: the body axis pushing this guard inward (obstacle on the guard's
+        # side) whose tangential projection has the bend's sign; most sensitive one wins
         d = None
-        if prior_dir_body is not None:
-            s = float(t @ prior_dir_body)
-            if abs(s) > 0.25 and s * z > 0:
-                d = prior_dir_body
-        if d is None:
-            # body axis pushing this guard inward (obstacle on the guard's side) whose
-            # tangential projection has the bend's sign; most sensitive one wins
-            best = 0.0
-            for ax in _BODY_AXES:
-                s = float(t @ ax)
-                if s * z > 0 and float(centres[i] @ -ax) > 0 and abs(s) > best:
-                    best, d = abs(s), ax
+        best = 0.0
+        for ax in _BODY_AXES:
+            s = float(t @ ax)
+            if s * z > 0 and float(centres[i] @ -ax) > 0 and abs(s) > best:
+                best, d = abs(s), ax
         if d is None:
             continue
-        s = float(t @ d)
-        guard_f[i] = (z / s) * d
+        p = centres[i] - geom.guard_radius_m * d
+        slide = np.zeros(2)
+        if mu > 0.0:
+            vp = v + yaw_rate_rad_s * np.array([-p[1], p[0]])
+            vperp = vp - (vp @ d) * d
+            sp = float(np.linalg.norm(vperp))
+            if sp > 0.01:
+                slide = vperp / sp
+        direction = d - mu * slide
+        denom = _cross(p - geom.hinge_body_m[i], direction)
+        if abs(denom) < 0.2 * geom.lever_m:
+            continue
+        normal = geom.stiffness_nm_rad * th / denom
+        if normal <= 0.0:
+            continue
+        guard_f[i] = normal * direction
         in_contact[i] = True
         perp = np.array([-d[1], d[0]])
-        sig_along = cfg.arm_sigma_n / abs(s)
+        sig_along = cfg.arm_sigma_n * geom.lever_m / abs(denom)
         cov += sig_along**2 * np.outer(d, d) + cfg.arm_perp_sigma_n**2 * np.outer(perp, perp)
     return ArmForces(guard_f.sum(axis=0), cov, guard_f, bend_rad, in_contact, int(ok.sum()))
 
@@ -184,17 +210,14 @@ class WrenchEstimator:
         arm_f = None
         if self.use_arms:
             bends = arm_bends_rad(self.geom, arms, t_s, self.cfg.arm_timeout_s)
-            prior = None
-            f_body_prev = rot.T @ kf.x
-            if np.linalg.norm(f_body_prev) > self.cfg.direction_min_n:
-                prior = f_body_prev / np.linalg.norm(f_body_prev)
-            arm_f = arm_spring_forces(self.geom, bends, self.cfg, prior)
+            vel_b = rot.T @ np.asarray(odom.vel_enu_m_s[:2], float)
+            arm_f = arm_spring_forces(self.geom, bends, self.cfg, vel_b, odom.yaw_rate_rad_s)
             self.last_arms = arm_f
             if arm_f.n_ok > 0:
                 # arms that are healthy and unbent also say "no force on this guard"
                 cov = arm_f.cov_body_n2
                 if not arm_f.in_contact.any():
-                    cov = np.eye(2) * self.cfg.arm_perp_sigma_n**2
+                    cov = np.eye(2) * self.cfg.arm_free_sigma_n**2
                 kf.update(rot @ arm_f.f_body_n, R=rot @ cov @ rot.T)
         if self.use_odom:
             r = self.residual.update(odom)

@@ -1,0 +1,157 @@
+"""Simulated measurements for the core: EKF odometry and the four arm-angle IMUs.
+
+Seeded (``numpy.random.Generator`` streams spawned from one seed), so equal seeds give
+equal samples. Each stream samples on its own clock (``odom_rate_hz``, ``arm_rate_hz``):
+a call returns a new sample once its period has elapsed and None otherwise, so the
+caller may poll every physics step. No latency is modelled; a sample is stamped with
+the time it was taken.
+
+Odometry (what PX4's EKF, fused with motion capture, publishes): position and velocity
+with white noise per horizontal axis, z fixed at the flight height (vz = 0), the
+attitude with a yaw error composed about the world z axis and a roll/pitch error about
+the body axes (``q = qz(dyaw) * q_wb * qxy(droll, dpitch)``), the yaw rate with white
+noise. A dropped sample returns None.
+
+Arm angles: each arm's TRUE bend (relative to the body, 0 at rest in the physics) plus
+the vehicle's calibrated neutral angle (``VehicleConfig.arm_neutral_deg``, the reading at
+rest, so ``reading - neutral`` is what the core uses), a constant per-arm bias drawn once
+from N(0, ``arm_bias_sigma_deg``) and white noise. A dropped arm is None in the tuple. A
+vehicle without arm sensors (``has_arm_sensors: false``) never produces a sample.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from snamd.config import VehicleConfig
+from snamd.types import ArmAngles, Odometry
+
+from .physics import TrueState
+from .sim_config import PhysicsConfig, SensorConfig
+
+_EPS_T = 1e-9
+
+
+def _qmul(a, b) -> tuple[float, float, float, float]:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
+
+
+def _qsmall(rx: float, ry: float, rz: float) -> tuple[float, float, float, float]:
+    """Quaternion of the rotation vector (rx, ry, rz)."""
+    ang = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if ang < 1e-15:
+        return (1.0, 0.0, 0.0, 0.0)
+    s = math.sin(ang / 2) / ang
+    return (math.cos(ang / 2), rx * s, ry * s, rz * s)
+
+
+class _Clock:
+    """Fixed-rate sampling schedule without drift (first sample at the first poll)."""
+
+    def __init__(self, rate_hz: float):
+        self.period = 1.0 / rate_hz
+        self.k = 0                      # index of the next sample
+        self.t0: float | None = None
+
+    def peek(self, t_s: float) -> bool:
+        return self.t0 is None or t_s + _EPS_T >= self.t0 + self.k * self.period
+
+    def due(self, t_s: float) -> bool:
+        """True (and advance) when a sample is due at ``t_s``."""
+        if self.t0 is None:
+            self.t0 = t_s
+        if t_s + _EPS_T < self.t0 + self.k * self.period:
+            return False
+        # skip samples the caller polled past (never bunch them up)
+        self.k = int(math.floor((t_s + _EPS_T - self.t0) / self.period)) + 1
+        return True
+
+
+class Sensors:
+    """Odometry and arm-angle streams from the true state."""
+
+    def __init__(self, cfg: SensorConfig, vehicle: VehicleConfig, seed: int | None = 0,
+                 height_m: float | None = None):
+        self.cfg = cfg
+        self.vehicle = vehicle
+        self.height_m = PhysicsConfig().body_z_m if height_m is None else float(height_m)
+        self.n_arms = len(vehicle.arm_azimuth_deg)
+        ss = np.random.SeedSequence(seed)
+        # separate streams: the noise does not depend on the dropout settings
+        s_bias, s_odom, s_odrop, s_arm, s_adrop = ss.spawn(5)
+        self._rng_odom = np.random.default_rng(s_odom)
+        self._rng_odom_drop = np.random.default_rng(s_odrop)
+        self._rng_arm = np.random.default_rng(s_arm)
+        self._rng_arm_drop = np.random.default_rng(s_adrop)
+        self.arm_bias_rad = np.random.default_rng(s_bias).normal(
+            0.0, math.radians(cfg.arm_bias_sigma_deg), self.n_arms)
+        self._arm_offset = (np.radians(np.asarray(vehicle.arm_neutral_deg, float))
+                            + self.arm_bias_rad).tolist()
+        self._odom_clock = _Clock(cfg.odom_rate_hz)
+        self._arm_clock = _Clock(cfg.arm_rate_hz)
+        self._sig_pos = cfg.pos_sigma_m
+        self._sig_vel = cfg.vel_sigma_m_s
+        self._sig_yaw = math.radians(cfg.yaw_sigma_deg)
+        self._sig_tilt = math.radians(cfg.tilt_sigma_deg)
+        self._sig_rate = cfg.yaw_rate_sigma_rad_s
+        self._sig_arm = math.radians(cfg.arm_sigma_deg)
+
+    def odometry_due(self, t_s: float) -> bool:
+        """Whether :meth:`odometry` would take a sample at ``t_s`` (lets the caller skip
+        computing the attitude in between)."""
+        return self._odom_clock.peek(t_s)
+
+    def arm_angles_due(self, t_s: float) -> bool:
+        return self.vehicle.has_arm_sensors and self._arm_clock.peek(t_s)
+
+    def odometry(self, t_s: float, state: TrueState,
+                 q_wb: tuple[float, float, float, float]) -> Odometry | None:
+        """A noisy odometry sample when one is due (``odom_rate_hz``), else None.
+
+        ``q_wb`` is the true attitude (w, x, y, z), e.g.
+        :func:`sim_bridge.autopilot.attitude_quaternion` of the autopilot's force.
+        """
+        if not self._odom_clock.due(t_s):
+            return None
+        # every sample's noise is drawn, dropped or not: the noise of later samples does
+        # not depend on the dropout probability
+        e = self._rng_odom.standard_normal(8).tolist()
+        p = self.cfg.odom_dropout_p
+        if p > 0.0 and self._rng_odom_drop.random() < p:
+            return None
+        sp, sv = self._sig_pos, self._sig_vel
+        pos = (float(state.pos_xy_m[0]) + sp * e[0], float(state.pos_xy_m[1]) + sp * e[1],
+               self.height_m)
+        vel = (float(state.vel_xy_m_s[0]) + sv * e[2], float(state.vel_xy_m_s[1]) + sv * e[3],
+               0.0)
+        q = _qmul(_qmul(_qsmall(0.0, 0.0, self._sig_yaw * e[4]), tuple(q_wb)),
+                  _qsmall(self._sig_tilt * e[5], self._sig_tilt * e[6], 0.0))
+        n = math.sqrt(sum(c * c for c in q))
+        q = tuple(c / n for c in q)
+        if q[0] < 0.0:
+            q = tuple(-c for c in q)
+        rate = float(state.yaw_rate_rad_s) + self._sig_rate * e[7]
+        return Odometry(t_s=float(t_s), pos_enu_m=pos, vel_enu_m_s=vel,
+                        q_wb=q, yaw_rate_rad_s=rate)  # type: ignore[arg-type]
+
+    def arm_angles(self, t_s: float, state: TrueState) -> ArmAngles | None:
+        """Noisy arm angles when due (``arm_rate_hz``), else None."""
+        if not self.vehicle.has_arm_sensors or not self._arm_clock.due(t_s):
+            return None
+        n = self.n_arms
+        e = self._rng_arm.standard_normal(n).tolist()
+        p = self.cfg.arm_dropout_p
+        drop = (self._rng_arm_drop.random(n) < p).tolist() if p > 0.0 else [False] * n
+        bend = state.arm_bend_rad
+        out: list[float | None] = []
+        for i in range(n):
+            out.append(None if drop[i] else
+                       float(bend[i]) + self._arm_offset[i] + self._sig_arm * e[i])
+        return ArmAngles(t_s=float(t_s), angle_rad=tuple(out))

@@ -1,0 +1,88 @@
+"""Command line: argument parsing, progress and summary tables; no business logic here."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from .config import ConfigError, load_config
+
+
+def _fail(msg: str, code: int = 2) -> int:
+    print(f"snamd: error: {msg}", file=sys.stderr)
+    return code
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    try:
+        from sim_bridge.sim_config import load_sim_config
+        from sim_bridge.worlds import WorldError, load_world
+    except ImportError as e:  # pragma: no cover - sim extra missing
+        return _fail(f"the simulator needs the 'sim' extra ({e}); pip install 'snamd[sim,viz]'")
+    from .sim_runner import run_sim
+
+    try:
+        cfg = load_config(args.config, args.profile)
+        world = load_world(args.world)
+        sim_cfg = load_sim_config(args.sim_config)
+    except (ConfigError, WorldError) as e:
+        return _fail(str(e))
+    if args.max_time is not None and not 1.0 <= args.max_time <= 86400.0:
+        return _fail(f"--max-time: {args.max_time:g} is out of range [1, 86400] seconds")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        return _fail(f"--out: {out} exists and is not a folder")
+
+    wall0 = time.monotonic()
+
+    def progress(t: float, state, points: int) -> None:
+        if not args.quiet:
+            rtf = t / max(time.monotonic() - wall0, 1e-6)
+            print(f"  t={t:6.1f} s  {state.name:<18} map points {points:6d}  "
+                  f"({rtf:4.0f}x real time)",
+                  flush=True)
+
+    if not args.quiet:
+        print(f"snamd sim: world {world.name}, profile {cfg.profile}, seed {args.seed} -> {out}",
+              flush=True)
+    try:
+        res = run_sim(world, cfg, out, sim_cfg=sim_cfg, seed=args.seed,
+                      max_time_s=args.max_time, progress=progress)
+    except OSError as e:
+        return _fail(f"cannot write the mission outputs: {e}", 1)
+    from sim_bridge.metrics import format_summary_table
+
+    wall = time.monotonic() - wall0
+    print(format_summary_table(res.metrics))
+    print(f"wall time {wall:.1f} s ({res.metrics.get('flight_time_s') or 0:.1f} s flown); "
+          f"outputs in {out}/ (map.ply, trajectory.csv, metrics.json, map.png)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="snamd", description=(
+        "Tactile navigation and mapping for a collision-resilient quadrotor (SNAM)."))
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("sim", help="lock-step simulated mission (core + MuJoCo physics)")
+    s.add_argument("--world", default="box", help="bundled world NAME or a world YAML PATH")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--profile", choices=("snamd", "thesis"), default=None,
+                   help="parameter profile (default: the config's, else snamd)")
+    s.add_argument("--config", default=None, help="snamd YAML config (overlays the profile)")
+    s.add_argument("--sim-config", default=None, help="simulator YAML config")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--max-time", type=float, default=None, help="mission time limit, s")
+    s.add_argument("--quiet", action="store_true", help="no progress lines")
+    s.set_defaults(func=cmd_sim)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,181 @@
+"""Lock-step simulated mission: the core against MuJoCo physics, faster than real time.
+
+The same ``Core.step`` the daemon runs, fed by the simulator's sensors, its setpoints
+flown by the emulated autopilot. Physics steps at ``dt`` (2 ms), the autopilot at its
+rate, the sensors at theirs (100 Hz), the core at the control rate (50 Hz) with the newest
+samples. Ground truth (true contacts) is logged for metrics only; the core never sees it.
+
+Before the mission the vehicle hovers still for ``calibration_s`` and the arms' neutral
+angles are calibrated from the arm sensors (snamd.calibration), as on the real drone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .calibration import neutral_from_samples
+from .config import SnamConfig, config_to_dict
+from .core import Core
+from .frames import rot_world_to_body
+from .map_writer import PlyMapWriter
+from .mission_log import TrajectoryLog, write_metrics, write_plot
+from .types import EndReason, State
+
+
+@dataclass
+class SimResult:
+    out_dir: Path
+    metrics: dict[str, Any]
+    end_reason: EndReason | None
+    map_points: np.ndarray
+    events: list[tuple[float, str]]
+    log: TrajectoryLog
+
+
+ProgressFn = Callable[[float, State, int], None]
+
+
+def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: int = 0,
+            max_time_s: float | None = None, calibration_s: float = 1.0,
+            progress: ProgressFn | None = None, progress_every_s: float = 5.0,
+            write_png: bool = True, recorder_factory=None) -> SimResult:
+    """Fly one mission; write map.ply, trajectory.csv, metrics.json (and map.png)."""
+    from sim_bridge.autopilot import EmulatedAutopilot
+    from sim_bridge.metrics import compute_mission_metrics
+    from sim_bridge.physics import XplorerSim
+    from sim_bridge.sensors import Sensors
+    from sim_bridge.sim_config import SimConfig
+
+    sim_cfg = sim_cfg or SimConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if max_time_s is not None:
+        cfg = dataclasses.replace(cfg, mission=dataclasses.replace(cfg.mission,
+                                                                   max_time_s=max_time_s))
+    veh = cfg.vehicle
+    sim = XplorerSim(world, veh, sim_cfg.physics)
+    ap = EmulatedAutopilot(sim_cfg.autopilot, veh.mass_kg, veh.yaw_inertia_kg_m2)
+    sensors = Sensors(sim_cfg.sensors, veh, seed, height_m=sim_cfg.physics.body_z_m)
+    g = cfg.wrench.gravity_m_s2
+    dt = sim.dt_s
+    ctrl_period = 1.0 / cfg.control.control_rate_hz
+    steps_per_tick = max(1, round(ctrl_period / dt))
+
+    st = sim.state()
+    ap.set_setpoint(st.pos_xy_m, st.yaw_rad)
+    force, torque = np.zeros(2), 0.0
+    latest_odom, latest_arms = None, None
+
+    def advance() -> None:
+        nonlocal force, torque, latest_odom, latest_arms
+        for _ in range(steps_per_tick):
+            s = sim.state()
+            force, torque = ap.update(s.t_s, s)
+            q = ap.attitude_quaternion(force, s.yaw_rad, veh.mass_kg, g)
+            o = sensors.odometry(s.t_s, s, q)
+            if o is not None:
+                latest_odom = o
+            a = sensors.arm_angles(s.t_s, s)
+            if a is not None:
+                latest_arms = a
+            sim.step(force, torque)
+
+    # ---- calibration hover: arm neutral angles from the sensors, vehicle still
+    samples: list[tuple] = []
+    n_cal = max(1, round(calibration_s / ctrl_period))
+    for _ in range(n_cal):
+        advance()
+        if latest_arms is not None:
+            samples.append(latest_arms.angle_rad)
+    if veh.has_arm_sensors and samples:
+        neutral = neutral_from_samples(samples, min_samples=min(20, len(samples)))
+        cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(veh, arm_neutral_deg=neutral))
+
+    core = Core(cfg)
+    writer = PlyMapWriter(out / "map.ply", binary=False)
+    log = TrajectoryLog(out / "trajectory.csv")
+    recorder = recorder_factory(out, cfg) if recorder_factory else None
+    events: list[tuple[float, str]] = []
+    all_pts: list[np.ndarray] = []
+    t0 = sim.state().t_s
+    first_touch_t: float | None = None
+    first_traversal_t: float | None = None
+    next_progress = 0.0
+    end_reason: EndReason | None = None
+    hard_stop = cfg.mission.max_time_s + 5.0
+    try:
+        while True:
+            advance()
+            s = sim.state()
+            t = s.t_s - t0
+            if first_touch_t is None and s.contacts:
+                first_touch_t = t
+            if latest_odom is None:
+                continue
+            odom = dataclasses.replace(latest_odom, t_s=latest_odom.t_s - t0)
+            arms = None if latest_arms is None or not veh.has_arm_sensors else \
+                dataclasses.replace(latest_arms, t_s=latest_arms.t_s - t0)
+            res = core.step(t, odom, arms)
+            if recorder is not None:
+                recorder.record(t, odom, arms, res)
+            for e in res.events:
+                events.append((t, e))
+            if first_traversal_t is None and res.state == State.TACTILE_TRAVERSAL:
+                first_traversal_t = t
+            if len(res.new_map_points):
+                writer.add_points(res.new_map_points)
+                all_pts.append(res.new_map_points)
+            if res.setpoint is not None:
+                ap.set_setpoint(np.asarray(res.setpoint.pos_enu_m[:2]), res.setpoint.yaw_rad,
+                                res.setpoint.acc_ff_enu_m_s2[:2], res.setpoint.vel_ff_enu_m_s[:2])
+            f_true_w = sim.total_contact_force_world_n()
+            f_true_b = rot_world_to_body(s.yaw_rad) @ f_true_w
+            log.add(t, odom.pos_enu_m, s.yaw_rad, res, (float(f_true_b[0]), float(f_true_b[1])))
+            if progress is not None and t >= next_progress:
+                progress(t, res.state, core.points_total)
+                next_progress += progress_every_s
+            if res.end_reason is not None:
+                end_reason = res.end_reason
+                break
+            if t > hard_stop:  # pragma: no cover - the FSM's max_time ends it first
+                end_reason = EndReason.MAX_TIME
+                break
+    finally:
+        writer.close()
+        log.close()
+        if recorder is not None:
+            recorder.close()
+    flight_time = log.t[-1] if log.t else 0.0
+    pts = np.vstack(all_pts) if all_pts else np.zeros((0, 3))
+    latency = None
+    if first_touch_t is not None and first_traversal_t is not None:
+        latency = first_traversal_t - first_touch_t
+    map_bytes = (out / "map.ply").stat().st_size
+    metrics = compute_mission_metrics(
+        world, pts, flight_time_s=flight_time, map_bytes=map_bytes,
+        contact_latency_s=latency, loop_closed=end_reason == EndReason.LOOP_CLOSED,
+        end_reason=end_reason, profile=cfg.profile, seed=seed, world_name=world.name,
+        extra={
+            "first_true_touch_s": first_touch_t,
+            "first_traversal_s": first_traversal_t,
+            "recoveries": sum(1 for _, e in events if e.startswith("recover attempt")),
+            "events": [f"{t:.2f} {e}" for t, e in events][:500],
+            "arm_neutral_deg": list(cfg.vehicle.arm_neutral_deg),
+            "config": config_to_dict(cfg),
+        })
+    write_metrics(out / "metrics.json", metrics)
+    if write_png:
+        title = f"{world.name} - profile {cfg.profile} - {end_reason.value if end_reason else ''}"
+        write_plot(out / "map.png", log, pts, world, title)
+    return SimResult(out, metrics, end_reason, pts, events, log)
+
+
+def nan_to_none(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else x

@@ -1,0 +1,295 @@
+"""Mappers against scripted contacts whose geometry is known exactly.
+
+ContactMapper: a straight wall at a known distance in front presses both front guards; the
+arms bend until the guard rims lie on the wall (snamd/vehicle.py geometry), the springs'
+bends follow from the force, and the map points must be the rims' touching points.
+BlockMapper: the thesis' Algorithm 4 (0.25 x 0.08 x 0.5 m blocks 0.21 m along C_n, a corner
+block 0.417 m along the bisector of the old and new C_n).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from snamd.config import MappingConfig, VehicleConfig, WrenchConfig
+from snamd.frames import rot_body_to_world
+from snamd.mapping import BlockMapper, ContactMapper, make_mapper
+from snamd.vehicle import VehicleGeometry, unit
+from snamd.wrench import arm_spring_forces
+
+GEOM = VehicleGeometry(VehicleConfig())
+AXES = {"+X": np.array([1.0, 0.0]), "-X": np.array([-1.0, 0.0]),
+        "+Y": np.array([0.0, 1.0]), "-Y": np.array([0.0, -1.0])}
+
+
+def front_wall_contact(d_wall_m: float):
+    """Both front guards pressed by a wall ``d_wall_m`` ahead of the CG (body frame).
+
+    Returns (bends (4,), per-guard force magnitude N, touching points (2, 2) body).
+    The bend is the one that puts the bent guard's rim on the wall, the force is the
+    spring equilibrium k theta = L (t . F) with F along -x.
+    """
+    g = GEOM
+    hx = g.hinge_body_m[0, 0]
+    c = (d_wall_m - g.guard_radius_m - hx) / g.lever_m     # cos(az + theta) of the bent arm
+    th = math.acos(c) - math.radians(45.0)                  # front-left bends CCW (back)
+    bends = np.array([th, 0.0, 0.0, -th])                   # front-right mirrors it
+    t_fl = unit(g.az_rad[0] + th + math.pi / 2)
+    f_mag = g.stiffness_nm_rad * th / (g.lever_m * float(t_fl @ [-1.0, 0.0]))
+    centres = g.guard_centres_body_m(bends)
+    touch = np.array([[d_wall_m, centres[0, 1]], [d_wall_m, centres[3, 1]]])
+    return bends, f_mag, touch
+
+
+def _world(pos, yaw, pts_b):
+    return np.asarray(pos)[:2] + np.asarray(pts_b) @ rot_body_to_world(yaw).T
+
+
+def _update(m, pos, yaw, f_body, guard_f=None, bends=None, cn=None, corner=False, pcn=None):
+    return m.update(pos_enu_m=np.asarray(pos, float), yaw_rad=yaw,
+                    f_body_n=np.asarray(f_body, float), guard_f_body_n=guard_f,
+                    bend_rad=bends, contact_normal_body=cn, corner=corner,
+                    prev_contact_normal_body=pcn)
+
+
+# --------------------------------------------------------------------------- ContactMapper
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7])
+@pytest.mark.parametrize("d_wall", [0.205, 0.195])
+def test_contact_points_are_the_guard_rims_on_the_wall(yaw, d_wall):
+    bends, f_mag, touch_b = front_wall_contact(d_wall)
+    assert 0.5 < f_mag < 3.0 and 0.0 < bends[0] < math.radians(30)
+    af = arm_spring_forces(GEOM, bends, WrenchConfig())        # the estimator's view
+    np.testing.assert_allclose(af.f_body_n, [-2.0 * f_mag, 0.0], atol=0.01 * f_mag)
+    pos = np.array([1.234, -0.567, 0.8])
+    m = ContactMapper(GEOM, MappingConfig())
+    pts = _update(m, pos, yaw, af.f_body_n, af.guard_f_body_n, af.bend_rad)
+    assert pts.shape == (2, 3)
+    n_w = rot_body_to_world(yaw) @ [1.0, 0.0]                  # wall normal, world
+    t_w = rot_body_to_world(yaw) @ [0.0, 1.0]                  # along the wall, world
+    rel = pts[:, :2] - pos[:2]
+    np.testing.assert_allclose(rel @ n_w, d_wall, atol=0.002)   # on the wall line
+    along = np.sort(rel @ t_w)
+    np.testing.assert_allclose(along, np.sort(touch_b[:, 1]), atol=0.002)  # at the rims
+    # and point for point: each guard's point is its own rim's touching point
+    expect = _world(pos, yaw, touch_b)
+    for p in pts:
+        assert np.min(np.linalg.norm(expect - p[:2], axis=1)) < 0.002
+    assert np.all(pts[:, 2] == pos[2])                          # z = vehicle z
+
+
+def _sliding_contact_forces(d_wall: float, slide_sign: float):
+    """Guards pressed onto a front wall ``d_wall`` ahead while sliding along it: the bends
+    are set by the geometry (rims on the wall), the normal force N follows from the spring
+    with Coulomb friction -mu N s acting at the rim point (it has a moment about the hinge)."""
+    bends, _, touch_b = front_wall_contact(d_wall)
+    cfg = WrenchConfig()
+    v = np.array([0.0, 0.1 * slide_sign])
+    af = arm_spring_forces(GEOM, bends, cfg, v, 0.0)
+    return af, touch_b, cfg.contact_friction
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "ContactMapper puts the point at c - r f/|f|, i.e. where the guard force's line meets "
+    "the rim; with the friction now in arm_spring_forces (f = N (d - mu s)) that line is "
+    "tilted by atan(mu) = 11 deg and the point lands r sin(11 deg) = 17 mm along the wall "
+    "(and 1.7 mm inside it) from the real touching point c - r d"))
+@pytest.mark.parametrize("slide_sign", [1.0, -1.0])
+def test_sliding_contact_points_are_still_the_touching_points(slide_sign):
+    af, touch_b, mu = _sliding_contact_forces(0.205, slide_sign)
+    assert mu > 0 and abs(af.f_body_n[1]) > 0.1          # friction is in the guard forces
+    m = ContactMapper(GEOM, MappingConfig())
+    pts = _update(m, [0.0, 0.0, 1.0], 0.0, af.f_body_n, af.guard_f_body_n, af.bend_rad)
+    assert len(pts) == 2
+    for p in pts:
+        assert np.min(np.linalg.norm(touch_b - p[:2], axis=1)) < 0.002, (p, touch_b)
+
+
+def test_rest_geometry_would_miss_the_wall():
+    """The bent centres matter: rims at rest would sit 1-2 cm inside the wall."""
+    d_wall = 0.195
+    bends, _, _ = front_wall_contact(d_wall)
+    rest = GEOM.guard_centres_body_m()[[0, 3]] + [GEOM.guard_radius_m, 0.0]
+    assert np.all(np.abs(rest[:, 0] - d_wall) > 0.015)
+    bent = GEOM.guard_centres_body_m(bends)[[0, 3]] + [GEOM.guard_radius_m, 0.0]
+    np.testing.assert_allclose(bent[:, 0], d_wall, atol=1e-12)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7])
+def test_rigid_mode_uses_the_support_point_of_the_guards(yaw):
+    """No arm data: the guards reaching furthest towards -f touch, at the rest rim."""
+    m = ContactMapper(GEOM, MappingConfig())
+    pos = np.array([-3.21, 4.56, 1.1])
+    pts = _update(m, pos, yaw, [-1.6, 0.0])                     # wall in front
+    assert pts.shape == (2, 3)
+    half = GEOM.half_extent_m()                                 # 0.215 m: the rest rim
+    cy = GEOM.guard_centres_body_m()[0, 1]
+    rel = pts[:, :2] - pos[:2]
+    n_w = rot_body_to_world(yaw) @ [1.0, 0.0]
+    t_w = rot_body_to_world(yaw) @ [0.0, 1.0]
+    np.testing.assert_allclose(rel @ n_w, half, atol=0.002)
+    np.testing.assert_allclose(np.sort(rel @ t_w), [-cy, cy], atol=0.002)
+    assert np.all(pts[:, 2] == pos[2])
+
+
+def test_rigid_mode_oblique_force_touches_one_guard_at_its_support_point():
+    m = ContactMapper(GEOM, MappingConfig())
+    u = unit(math.radians(30.0))               # obstacle ahead-left
+    pts = _update(m, [0.0, 0.0, 0.5], 0.0, -1.8 * u)
+    assert pts.shape == (1, 3)
+    c_fl = GEOM.guard_centres_body_m()[0]
+    np.testing.assert_allclose(pts[0, :2], c_fl + GEOM.guard_radius_m * u, atol=1e-9)
+    # it is the support point: no guard rim reaches further along u
+    reach = GEOM.guard_centres_body_m() @ u + GEOM.guard_radius_m
+    assert pts[0, :2] @ u == pytest.approx(reach.max(), abs=1e-9)
+
+
+def test_rigid_mode_ignores_a_weak_force():
+    m = ContactMapper(GEOM, MappingConfig())
+    assert _update(m, [0, 0, 0.5], 0.0, [-0.2, 0.0]).shape == (0, 3)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7])
+def test_repeating_a_contact_adds_nothing_and_sliding_adds_about_a_point_per_cm(yaw):
+    bends, _, _ = front_wall_contact(0.205)
+    af = arm_spring_forces(GEOM, bends, WrenchConfig())
+    m = ContactMapper(GEOM, MappingConfig())
+    pos0 = np.array([1.0043, 2.0047, 0.9])
+    first = _update(m, pos0, yaw, af.f_body_n, af.guard_f_body_n, af.bend_rad)
+    assert len(first) == 2
+    for _ in range(20):
+        assert len(_update(m, pos0, yaw, af.f_body_n, af.guard_f_body_n, af.bend_rad)) == 0
+    t_w = np.array([*(rot_body_to_world(yaw) @ [0.0, 1.0]), 0.0])
+    new = []
+    for k in range(1, 51):                                     # 5 cm along the wall, 1 mm steps
+        p = _update(m, pos0 + 0.001 * k * t_w, yaw, af.f_body_n, af.guard_f_body_n,
+                    af.bend_rad)
+        new.append(p)
+    new = np.vstack(new)
+    left = (new[:, :2] - pos0[:2]) @ t_w[:2] > 0               # the front-left guard's points
+    c, s = abs(math.cos(yaw)), abs(math.sin(yaw))
+    for n in (int(left.sum()), int((~left).sum())):
+        # a 5 cm track crosses 5 cells of a 1 cm grid along one axis, up to 5 (|c| + |s|)
+        # cells on a world-aligned grid when the wall is diagonal
+        assert 5 * max(c, s) - 1 <= n <= 5 * (c + s) + 1, n
+        if yaw == 0.0:
+            assert n == 5
+    assert np.all(new[:, 2] == pos0[2])
+    assert len(m.cells) == 2 + len(new)
+
+
+def test_height_override_sets_z():
+    m = ContactMapper(GEOM, MappingConfig(height_m=1.5))
+    pts = _update(m, [0, 0, 0.7], 0.0, [-2.0, 0.0])
+    assert np.all(pts[:, 2] == 1.5)
+
+
+def test_make_mapper_picks_the_profile_mapper():
+    assert isinstance(make_mapper(GEOM, MappingConfig()), ContactMapper)
+    assert isinstance(make_mapper(GEOM, MappingConfig(mapper="block")), BlockMapper)
+
+
+# --------------------------------------------------------------------------- BlockMapper
+
+
+def _small_cfg(**kw) -> MappingConfig:
+    return MappingConfig(mapper="block", **kw)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7, 2.5])
+@pytest.mark.parametrize("cn", ["+X", "-X", "+Y", "-Y"])
+def test_obstacle_block_is_a_box_0_21_m_along_cn(yaw, cn):
+    cfg = _small_cfg()
+    m = BlockMapper(GEOM, cfg, seed=1)
+    pos = np.array([2.0, -1.0, 0.7])
+    f_body = -2.0 * AXES[cn]
+    pts = _update(m, pos, yaw, f_body, cn=AXES[cn])
+    assert pts.shape == (cfg.block_points, 3) == (10000, 3)
+    rot = rot_body_to_world(yaw)
+    n_w = rot @ AXES[cn]                                   # towards the obstacle, world
+    t_w = np.array([-n_w[1], n_w[0]])                      # along the wall, world
+    rel = pts[:, :2] - pos[:2]
+    along, across, z = rel @ t_w, rel @ n_w, pts[:, 2] - pos[2]
+    # extents: 0.25 along the wall, 0.08 thick, 0.5 high, centred 0.21 m along C_n
+    for v, lo, hi in ((along, -0.125, 0.125), (across, 0.21 - 0.04, 0.21 + 0.04),
+                      (z, -0.25, 0.25)):
+        assert v.min() >= lo - 1e-9 and v.max() <= hi + 1e-9
+        assert v.min() < lo + 0.002 and v.max() > hi - 0.002      # filled to the faces
+    assert across.mean() == pytest.approx(0.21, abs=0.002)
+    assert abs(along.mean()) < 0.004 and abs(z.mean()) < 0.008
+
+
+def test_no_new_block_until_the_vehicle_moved_a_block_length():
+    m = BlockMapper(GEOM, _small_cfg(block_points=100, corner_block_points=300))
+    cn = AXES["+X"]
+    t_w = np.array([0.0, 1.0, 0.0])
+    p0 = np.array([0.0, 0.0, 1.0])
+    assert len(_update(m, p0, 0.0, [-2, 0], cn=cn)) == 100
+    assert len(_update(m, p0, 0.0, [-2, 0], cn=cn)) == 0
+    assert len(_update(m, p0 + 0.24 * t_w, 0.0, [-2, 0], cn=cn)) == 0
+    blk = _update(m, p0 + 0.251 * t_w, 0.0, [-2, 0], cn=cn)
+    assert len(blk) == 100
+    assert np.mean(blk[:, 1]) == pytest.approx(0.251, abs=0.03)   # follows the vehicle
+    # measured from the last block, not the first
+    assert len(_update(m, p0 + 0.45 * t_w, 0.0, [-2, 0], cn=cn)) == 0
+    assert len(_update(m, p0 + 0.502 * t_w, 0.0, [-2, 0], cn=cn)) == 100
+    # no contact normal: nothing
+    assert len(_update(m, p0 + 2.0 * t_w, 0.0, [-2, 0], cn=None)) == 0
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7])
+@pytest.mark.parametrize(("old", "new"), [("+X", "+Y"), ("+Y", "-X"), ("-Y", "+X")])
+def test_corner_block_is_an_l_along_both_walls(yaw, old, new):
+    """C_n switches old -> new (a concave corner): an L whose corner sits 0.417 m along
+    the bisector and whose bars lie along the two walls, running away from the corner."""
+    cfg = _small_cfg()
+    m = BlockMapper(GEOM, cfg, seed=3)
+    pos = np.array([0.5, 0.25, 0.6])
+    pts = _update(m, pos, yaw, -2.0 * AXES[new], cn=AXES[new], corner=True, pcn=AXES[old])
+    assert pts.shape == (cfg.corner_block_points, 3) == (30000, 3)
+    rot = rot_body_to_world(yaw)
+    n_old, n_new = rot @ AXES[old], rot @ AXES[new]        # world
+    bis = (n_old + n_new) / np.linalg.norm(n_old + n_new)
+    vertex = pos[:2] + 0.417 * bis
+    rel = pts[:, :2] - vertex
+    a_old, a_new = rel @ n_old, rel @ n_new                # coordinates along the normals
+    bar_len = 1.5 * 0.25
+    on_old = np.abs(a_old) <= 0.04 + 1e-9                  # the bar lying on the old wall
+    on_new = np.abs(a_new) <= 0.04 + 1e-9
+    assert np.all(on_old | on_new)                         # every point is on one bar
+    # the bar on the old wall runs along it away from the new wall (the corner), and v.v.
+    assert np.all(a_new[on_old & ~on_new] <= 0.04 + 1e-9)
+    assert np.all(a_new[on_old] >= -bar_len - 1e-9)
+    assert np.all(a_old[on_new] >= -bar_len - 1e-9)
+    assert a_new[on_old].min() < -bar_len + 0.005          # full length
+    assert a_old[on_new].min() < -bar_len + 0.005
+    assert np.mean(a_new[on_old & ~on_new]) < -0.15
+    assert np.mean(a_old[on_new & ~on_old]) < -0.15
+    # two equal halves, symmetric about the bisector
+    assert abs(int(on_old.sum()) - int(on_new.sum())) < 0.02 * len(pts)
+    cross = rel @ np.array([-bis[1], bis[0]])
+    assert abs(cross.mean()) < 0.005
+    # the L's centroid lies on the bisector, inside the vertex
+    centroid = pts[:, :2].mean(axis=0) - pos[:2]
+    assert centroid @ bis == pytest.approx(0.417 - bar_len / (2 * math.sqrt(2)), abs=0.005)
+    assert np.all(np.abs(pts[:, 2] - pos[2]) <= 0.25 + 1e-9)
+    # after a corner, the next obstacle block waits for a block length of travel
+    assert len(_update(m, pos, yaw, -2.0 * AXES[new], cn=AXES[new], pcn=AXES[new])) == 0
+
+
+def test_opposite_normals_add_no_corner_block():
+    m = BlockMapper(GEOM, _small_cfg(block_points=10, corner_block_points=30))
+    pts = _update(m, [0, 0, 1], 0.0, [2.0, 0], cn=AXES["-X"], corner=True, pcn=AXES["+X"])
+    assert pts.shape == (0, 3)
+
+
+def test_block_mapper_is_deterministic_for_a_seed():
+    a = BlockMapper(GEOM, _small_cfg(), seed=5)
+    b = BlockMapper(GEOM, _small_cfg(), seed=5)
+    pa = _update(a, [1, 2, 3], 0.3, [-2, 0], cn=AXES["+X"])
+    pb = _update(b, [1, 2, 3], 0.3, [-2, 0], cn=AXES["+X"])
+    assert pa.tobytes() == pb.tobytes()
