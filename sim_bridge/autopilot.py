@@ -105,6 +105,7 @@ class EmulatedAutopilot:
         self._sp: tuple[float, float, float] | None = None
         self._acc_ff = (0.0, 0.0)
         self._vel_ff = (0.0, 0.0)
+        self._yaw_rate_ff = 0.0
         self.reset()
 
     def reset(self) -> None:
@@ -123,7 +124,7 @@ class EmulatedAutopilot:
 
     # ------------------------------------------------------------------ setpoints
     def set_setpoint(self, pos_xy_m, yaw_rad: float, acc_ff_xy_m_s2=None,
-                     vel_ff_xy_m_s=None) -> None:
+                     vel_ff_xy_m_s=None, yaw_rate_ff_rad_s: float = 0.0) -> None:
         """Position + yaw, with PX4's optional acceleration feed-forward (added to the
         velocity loop's output, as PX4's PositionControl does with the setpoint's
         acceleration field)."""
@@ -132,6 +133,7 @@ class EmulatedAutopilot:
             float(acc_ff_xy_m_s2[0]), float(acc_ff_xy_m_s2[1]))
         self._vel_ff = (0.0, 0.0) if vel_ff_xy_m_s is None else (
             float(vel_ff_xy_m_s[0]), float(vel_ff_xy_m_s[1]))
+        self._yaw_rate_ff = float(yaw_rate_ff_rad_s)
 
     @property
     def setpoint(self) -> tuple[float, float, float] | None:
@@ -194,7 +196,7 @@ class EmulatedAutopilot:
         self._force = np.array([self.mass_kg * satx, self.mass_kg * saty])
 
         # ---- yaw P -> rate setpoint -> rate PI(D) -> torque
-        rsp = cfg.yaw_p * _wrap_pi(spyaw - yaw)
+        rsp = cfg.yaw_p * _wrap_pi(spyaw - yaw) + self._yaw_rate_ff
         rsp = max(-cfg.yaw_rate_max_rad_s, min(cfg.yaw_rate_max_rad_s, rsp))
         self.yaw_rate_sp_rad_s = rsp
         rdot = 0.0 if self._r_prev is None else (rate - self._r_prev) / dt

@@ -128,7 +128,8 @@ class Core:
         sp = Setpoint((float(out.setpoint_xy_m[0]), float(out.setpoint_xy_m[1]),
                        float(self.z_hold)), wrap_2pi(out.yaw_sp_rad),
                       (float(out.acc_ff_xy_m_s2[0]), float(out.acc_ff_xy_m_s2[1]), 0.0),
-                      (float(out.vel_ff_xy_m_s[0]), float(out.vel_ff_xy_m_s[1]), 0.0))
+                      (float(out.vel_ff_xy_m_s[0]), float(out.vel_ff_xy_m_s[1]), 0.0),
+                      float(out.yaw_rate_ff_rad_s))
         self.last_setpoint = sp
         cn_vec = tuple(AXES[out.contact_normal]) if out.contact_normal else None
         lam_vec = tuple(AXES[out.move_dir]) if out.move_dir else None

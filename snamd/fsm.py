@@ -104,6 +104,7 @@ class FsmOutput:
     move_dir: str | None
     acc_ff_xy_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(2))  # world
     vel_ff_xy_m_s: np.ndarray = field(default_factory=lambda: np.zeros(2))   # world
+    yaw_rate_ff_rad_s: float = 0.0
     corner: bool = False                   # lambda changed this tick (BlockMapper)
     face_id: int = 0                       # a new face: new traversal or a new C_n
     prev_contact_normal: str | None = None
@@ -139,6 +140,7 @@ class SnamFsm:
         self.yaw_sp = 0.0
         self.acc_ff = np.zeros(2)
         self.vel_ff = np.zeros(2)
+        self.yaw_rate_ff = 0.0
         # traversal / turning
         self.lost_s = 0.0
         self.turn_sign = -1.0
@@ -273,6 +275,7 @@ class SnamFsm:
         prev_cn = self.cn
         self.acc_ff = np.zeros(2)
         self.vel_ff = np.zeros(2)
+        self.yaw_rate_ff = 0.0
         yaw_des = self.yaw_adm.step(inp.yaw_rad, dt)
         rot = rot_body_to_world(inp.yaw_rad)
         in_contact_state = self.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
@@ -335,7 +338,7 @@ class SnamFsm:
         if self.state != State.DONE:
             self.sp_xy = frontier_bound(self.sp_xy, pos, th.d_step_m, inp.yaw_rad)
         return FsmOutput(self.sp_xy.copy(), wrap_2pi(self.yaw_sp), self.state, self.cn,
-                         self.lam, self.acc_ff.copy(), self.vel_ff.copy(), corner,
+                         self.lam, self.acc_ff.copy(), self.vel_ff.copy(), self.yaw_rate_ff, corner,
                          self.face_id, prev_cn, events,
                          self.end_reason)
 
@@ -358,10 +361,12 @@ class SnamFsm:
         self.contact_adm.reset(max(lead, 0.0))
 
     def _contact_setpoint(self, pos: np.ndarray, rot: np.ndarray, f: np.ndarray,
-                          along_lam_m: float, dt: float, speed: float = 0.0) -> None:
+                          along_lam_m: float, dt: float, speed: float = 0.0,
+                          f_des: float | None = None) -> None:
         cn_b = AXES[self.cn]
+        f_des = self.th.f_des_n if f_des is None else f_des
         f_n = -float(f @ cn_b)             # pressing force, positive in contact
-        x_adm = self.contact_adm.step(self.th.f_des_n, f_n, dt)
+        x_adm = self.contact_adm.step(f_des, f_n, dt)
         delta_b = along_lam_m * AXES[self.lam] + x_adm * cn_b
         self.sp_xy = pos + rot @ delta_b
         if not self.frontier_advance:
@@ -372,7 +377,7 @@ class SnamFsm:
             share = min(max(f_n / max(self.th.f_release_n, 1e-6), 0.0), 1.0)
             m = self.cfg.vehicle.mass_kg
             friction = self.cfg.wrench.contact_friction * max(f_n, 0.0) if speed > 0 else 0.0
-            self.acc_ff = share * ((self.th.f_des_n / m) * (rot @ cn_b)
+            self.acc_ff = share * ((f_des / m) * (rot @ cn_b)
                                    + (friction / m) * (rot @ AXES[self.lam]))
 
     def _lambda_advance(self, speed: float, dt: float, pos: np.ndarray,
@@ -413,26 +418,30 @@ class SnamFsm:
                                     "yaw rate above psi_dot_0")
                 return
         else:
+            # The face ends in two steps. With arm sensors the leading guard leaves it first,
+            # exactly at its end; the vehicle then slides on with a light touch (so the
+            # trailing guard's moment does not turn it) until the trailing guard leaves it
+            # too, and pivots about the edge with that guard. Rigid: only the second step.
             gc = inp.guard_contact
+            trail = self._trailing_guard()
             if gc is not None:
-                # with arm sensors: the face ends where the leading guard leaves it
-                lead = self._leading_guard()
-                if gc[lead]:
+                if gc[self._leading_guard()]:
                     self._lead_touched, self._lead_lost_s = True, 0.0
-                    self._edge_w = self._edge_from_lead(pos, rot, lead, inp.bend_rad, settled)
                 elif self._lead_touched:
                     self._lead_lost_s += inp.dt_s
-                ended = self._lead_touched and self._lead_lost_s >= th.contact_lost_s
+                self._past_end = self._lead_touched and self._lead_lost_s >= th.contact_lost_s
+                trail_touch = bool(gc[trail])
             else:
-                # rigid: the face ends when the last guard (the trailing one) leaves it
-                if in_contact:
-                    self._edge_w = pos + rot @ self._rim_point_body(self._trailing_guard())
-                ended = self.lost_s >= th.contact_lost_s
-            if settled and ended and self._edge_w is not None:
+                trail_touch = in_contact
+            if trail_touch:
+                self._edge_w = self._edge_from_guard(pos, rot, trail, inp.bend_rad,
+                                                     settled and not self._past_end)
+            if settled and self.lost_s >= th.contact_lost_s and self._edge_w is not None:
                 self._start_pivot(inp, pos, events)
                 return
         adv = self._lambda_advance(self.ctl.traverse_speed_m_s, inp.dt_s, pos, rot)
-        self._contact_setpoint(pos, rot, f, adv, inp.dt_s, self.ctl.traverse_speed_m_s)
+        f_des = self.PAST_END_F_N if self._past_end else th.f_des_n
+        self._contact_setpoint(pos, rot, f, adv, inp.dt_s, self.ctl.traverse_speed_m_s, f_des)
         if self.thesis_turning or not settled:
             self.yaw_sp = yaw_des          # compliant: conform to the wall (two-point contact)
             self._yaw_hold = None
@@ -448,28 +457,32 @@ class SnamFsm:
         self._path: list[tuple[float, float]] = []
         self._edge_w: np.ndarray | None = None
         self._face_n: float | None = None
+        self._face_frame: tuple[np.ndarray, np.ndarray] | None = None
         self._lead_touched = False
         self._lead_lost_s = 0.0
+        self._past_end = False
         self.t_state = t
 
-    def _edge_from_lead(self, pos: np.ndarray, rot: np.ndarray, lead: int,
-                        bend_rad: np.ndarray | None, settled: bool) -> np.ndarray:
+    def _edge_from_guard(self, pos: np.ndarray, rot: np.ndarray, guard: int,
+                         bend_rad: np.ndarray | None, learn: bool) -> np.ndarray:
         """Where the face ends, if it ends now: the point of the face line at one guard
-        radius from the leading guard's centre, on the side it came from.
+        radius from the guard's centre, on the side it came from.
 
         A guard's spring unloads as the guard passes the edge, so the guard follows the
         edge round for a few centimetres before it lets go; its rim point along C_n is then
         beyond the edge, but its centre stays one radius from the edge itself. The face
-        line is learnt while the leading guard slides on it (settled traversal).
+        line is learnt (``learn``) while the guard slides on it in steady contact.
         """
         g = self.geom
         b = None if bend_rad is None else np.nan_to_num(bend_rad)
-        c_w = pos + rot @ g.guard_centres_body_m(b)[lead]
-        # the face's own frame: the held yaw (the body itself may be deflected)
-        rot_f = rot_body_to_world(self._yaw_hold) if self._yaw_hold is not None else rot
-        cn_w, lam_w = rot_f @ AXES[self.cn], rot_f @ AXES[self.lam]
+        c_w = pos + rot @ g.guard_centres_body_m(b)[guard]
+        # the face's own frame, fixed when the face is first learnt (the body itself may be
+        # deflected, and turning the frame about the world origin would move the line)
+        if self._face_frame is None:
+            self._face_frame = (rot @ AXES[self.cn], rot @ AXES[self.lam])
+        cn_w, lam_w = self._face_frame
         rim_n = float(c_w @ cn_w) + g.guard_radius_m
-        if settled:
+        if learn:
             self._face_n = rim_n if self._face_n is None else \
                 self._face_n + 0.05 * (min(rim_n, self._face_n + 0.002) - self._face_n)
         face_n = self._face_n if self._face_n is not None else rim_n
@@ -517,20 +530,20 @@ class SnamFsm:
         # a single guard's contact moment deflects the autopilot's soft yaw loop (~0.5 Nm
         # per rad on PX4-like gains): an integral on the yaw error takes the deflection out
         err = angle_diff(wrap_2pi(self._yaw_hold), inp.yaw_rad)
-        lim = math.radians(30.0)
+        lim = math.radians(15.0)
         self._yaw_int = min(max(self._yaw_int + self.YAW_I_PER_S * err * inp.dt_s, -lim), lim)
         return self._yaw_hold + self._yaw_int
 
-    YAW_I_PER_S = 2.0
+    YAW_I_PER_S = 0.7
     ALIGN_SPAN_M = 0.15
     ALIGN_RATE_RAD_S = 0.15
 
     def _start_pivot(self, inp: FsmInput, pos: np.ndarray, events: list[str]) -> None:
         """The face ended: pivot clockwise about its edge, where the guard last touched.
 
-        With arm sensors the edge is where the leading guard left the face: pivoting about
-        it swings the trailing guard away from the old face and lays the leading guard on
-        the next face at the edge. Rigid, it is where the trailing guard left it.
+        The pivot guard is the trailing one, which left the face last, at its edge: turning
+        about it swings the leading guard through the free space beyond the edge on to the
+        next face, and lifts the trailing guard off the old one.
         """
         # start from the measured yaw (unwrapped next to the admittance's state)
         yaw0 = self.yaw_adm.value_unwrapped + angle_diff(inp.yaw_rad, self.yaw_adm.value_unwrapped)
@@ -541,8 +554,7 @@ class SnamFsm:
         # the centre relative to the edge, in the body frame, as it is now (the pivot guard
         # may already have rolled some way round the edge: any rim point can be the pivot),
         # pressed 1 cm further onto the edge
-        guard = self._leading_guard() if inp.guard_contact is not None \
-            else self._trailing_guard()
+        guard = self._trailing_guard()
         c_w = pos + rot0 @ self.geom.guard_centres_body_m()[guard]
         to_edge = p - c_w
         n = float(np.linalg.norm(to_edge))
@@ -554,6 +566,7 @@ class SnamFsm:
         self._start_turning(inp.t_s, -1.0, events, "wall ended")
 
     PIVOT_PRESS_M = 0.01
+    PAST_END_F_N = 0.5
     PIVOT_PUSH_N = 0.6
     YAW_BLOCKED_RAD = math.radians(8.0)
 
@@ -597,6 +610,7 @@ class SnamFsm:
         self.sp_xy = self._pivot_w + arm
         rate = self.turn_sign * th.turn_rate_rad_s
         self.vel_ff = rate * np.array([-arm[1], arm[0]])
+        self.yaw_rate_ff = rate
         if self.ctl.force_feedforward:
             # keep the pivot guard on the edge: push from its centre towards the edge, gently
             c_w = pos + rot @ self.geom.guard_centres_body_m()[self._pivot_guard]

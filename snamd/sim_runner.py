@@ -134,7 +134,8 @@ def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: 
                 all_pts.append(res.new_map_points)
             if res.setpoint is not None:
                 ap.set_setpoint(np.asarray(res.setpoint.pos_enu_m[:2]), res.setpoint.yaw_rad,
-                                res.setpoint.acc_ff_enu_m_s2[:2], res.setpoint.vel_ff_enu_m_s[:2])
+                                res.setpoint.acc_ff_enu_m_s2[:2], res.setpoint.vel_ff_enu_m_s[:2],
+                                res.setpoint.yaw_rate_ff_rad_s)
             f_true_w = sim.total_contact_force_world_n()
             f_true_b = rot_world_to_body(s.yaw_rad) @ f_true_w
             log.add(t, odom.pos_enu_m, s.yaw_rad, res, (float(f_true_b[0]), float(f_true_b[1])))

@@ -72,13 +72,15 @@ class Setpoint:
     loop alone gives only about 2 N per metre of setpoint error. ``vel_ff_enu_m_s`` is the
     velocity feed-forward PX4 adds to its position loop's output (the same message's
     velocity field), so a moving setpoint is tracked without a lag that PX4's velocity
-    integrator would have to wind up to remove.
+    integrator would have to wind up to remove; ``yaw_rate_ff_rad_s`` likewise for yaw (the
+    message's yaw_rate, PX4's yawspeed feed-forward).
     """
 
     pos_enu_m: tuple[float, float, float]
     yaw_rad: float
     acc_ff_enu_m_s2: tuple[float, float, float] = (0.0, 0.0, 0.0)
     vel_ff_enu_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw_rate_ff_rad_s: float = 0.0
 
 
 @dataclass(frozen=True)
