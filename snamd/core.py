@@ -48,6 +48,7 @@ class Core:
         self.fault_active = False
         self.last_setpoint: Setpoint | None = None
         self.points_total = 0
+        self._flushed = False
         self._zero_wrench = WrenchEstimate((0.0, 0.0), (0.0, 0.0), (0.0, 0.0, 0.0, 0.0),
                                            (0.0, 0.0), self.estimator.source_label, 0)
         self.last_wrench = self._zero_wrench
@@ -55,6 +56,15 @@ class Core:
     @property
     def state(self) -> State:
         return self.fsm.state
+
+    def flush_map(self) -> np.ndarray:
+        """Release the points the mapper still holds (end of mission); once."""
+        if self._flushed:
+            return _EMPTY
+        self._flushed = True
+        pts = self.mapper.flush()
+        self.points_total += len(pts)
+        return pts
 
     def stop(self, t_s: float, reason: EndReason = EndReason.STOPPED) -> list[str]:
         """End the mission from outside (pilot, signal, end of recording): hold."""
@@ -124,6 +134,8 @@ class Core:
                 move_dir_body=AXES[out.move_dir] if out.move_dir else None,
                 face_id=out.face_id)
             self.points_total += len(new_pts)
+        if out.state == State.DONE and not self._flushed:
+            new_pts = np.vstack([new_pts, self.flush_map()])
 
         sp = Setpoint((float(out.setpoint_xy_m[0]), float(out.setpoint_xy_m[1]),
                        float(self.z_hold)), wrap_2pi(out.yaw_sp_rad),

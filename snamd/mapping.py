@@ -47,22 +47,75 @@ def _to_world(pos: np.ndarray, yaw: float, pts_b: np.ndarray) -> np.ndarray:
     return np.stack([x, y, np.broadcast_to(z, x.shape)], axis=1)
 
 
+def _fit_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(centroid, unit direction) of a straight run of points, or None if too short."""
+    if len(pts) < 5:
+        return None
+    c = pts.mean(axis=0)
+    _, sv, vt = np.linalg.svd(pts - c, full_matrices=False)
+    if sv[0] < 1e-9 or (len(sv) > 1 and sv[1] / sv[0] > 0.2):
+        return None
+    return c, vt[0]
+
+
+def _off_line_m(pts: np.ndarray, line: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    c, d = line
+    rel = pts[:, :2] - c
+    return np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0])
+
+
+def _straight_filter(pts: list[np.ndarray], face_pts: list[np.ndarray],
+                     line: tuple[np.ndarray, np.ndarray] | None = None) -> list[np.ndarray]:
+    """On a straight face (residual below 2.5 mm), drop points more than 3 sigma (at least
+    4 mm) off its line: sensor outliers, not wall. Curved faces are left alone."""
+    if not pts or len(face_pts) < 10:
+        return pts
+    fp = np.asarray(face_pts)
+    line = line or _fit_line(fp[:, :2])
+    if line is None:
+        return pts
+    sigma = float(np.sqrt(np.mean(_off_line_m(fp, line) ** 2)))
+    if sigma > 0.0025:
+        return pts
+    off = _off_line_m(np.asarray(pts), line)
+    lim = max(0.004, 3.0 * sigma)
+    return [p for p, o in zip(pts, off, strict=True) if o <= lim]
+
+
+def _intersect(l1: tuple[np.ndarray, np.ndarray], l2: tuple[np.ndarray, np.ndarray]
+               ) -> np.ndarray | None:
+    (c1, d1), (c2, d2) = l1, l2
+    m = np.array([[d1[0], -d2[0]], [d1[1], -d2[1]]])
+    if abs(np.linalg.det(m)) < 0.3:          # nearly parallel: no corner to speak of
+        return None
+    t = np.linalg.solve(m, c2 - c1)
+    return c1 + t[0] * d1
+
+
 class ContactMapper:
     """Contact points on the guard rims, de-duplicated; see the module docstring.
 
-    One physical filter on top, for the *end of a face*: a guard's spring unloads as its
-    guard passes the edge where a face ends, and the guard follows the edge round for a
-    few centimetres (for a bend theta the centre travels up to
-    ``sqrt(r_g**2 - (r_g - L theta)**2)``, about 3.5 cm at 1.25 N) while the arm model,
-    which takes the normal along C_n, puts the point on the rim beyond the edge. So a
-    guard's points are held back until the same guard has touched again
-    ``CONFIRM_M`` further along lambda (the face goes on), and dropped if it leaves the
-    face first. At a concave corner (a new wall ahead) the held points are confirmed: the
-    face did reach the new wall. The face ends are thus slightly short, never long, so
-    the map's outline does not grow past the obstacle's.
+    Two physical filters on top, both about the *ends of faces*:
+
+    1. A guard's spring unloads as the guard passes the edge where a face ends, and the
+       guard rolls round the edge for a few centimetres while the arm model, which takes
+       the normal along C_n, puts the point on the rim beyond the edge. So a guard's
+       points are held until the same guard has touched again ``CONFIRM_M`` further along
+       lambda, and dropped if it leaves the face first.
+    2. What is left of a roll still reaches a centimetre or two past the edge, more than
+       the 1 % a box's dimensions are measured to. But the edge is where the face's line
+       meets the next face's line, and both lines are known to a millimetre. So the last
+       ``TAIL_M`` of a face and the first ``TAIL_M`` of the next are held until the next
+       face's line is known (``LINE_M`` of it), then cut at the two lines' intersection.
+       A mission's end, or a next face that never grows long enough, releases them uncut.
+
+    Held points are map data not yet vouched for; they are released by :meth:`flush`.
     """
 
     CONFIRM_M = 0.05
+    TAIL_M = 0.12
+    LINE_M = 0.10
+    EDGE_MARGIN_M = 0.0
 
     def __init__(self, geom: VehicleGeometry, cfg: MappingConfig, min_force_n: float = 0.3):
         self.geom = geom
@@ -71,6 +124,13 @@ class ContactMapper:
         self.cells: set[tuple[int, int]] = set()
         self._face: int | None = None
         self._pending: dict[int, list[tuple[float, np.ndarray]]] = {}
+        # current face: its direction, its points (for its line), and held points
+        self._lam_w: np.ndarray | None = None
+        self._face_pts: list[np.ndarray] = []
+        self._held: list[np.ndarray] = []         # this face's tail, not yet released
+        self._head_open = False                   # this face's head waits for a cut too
+        self._prev: tuple[tuple[np.ndarray, np.ndarray], np.ndarray, list] | None = None
+        self._acc: dict[tuple[int, int], list] = {}
 
     def contact_points_body(self, f_body_n: np.ndarray, guard_f_body_n: np.ndarray | None,
                             bend_rad: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -104,16 +164,19 @@ class ContactMapper:
         w = _to_world(pos, yaw_rad, pts_b) if len(pts_b) else np.zeros((0, 3))
         if move_dir_body is None:
             return self._dedup(list(w))
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        lam_b = np.asarray(move_dir_body, float)
+        lam_w = np.array([c * lam_b[0] - s * lam_b[1], s * lam_b[0] + c * lam_b[1]])
+        out: list[np.ndarray] = []
         confirmed: list[np.ndarray] = []
         if face_id != self._face:
             if corner:            # concave corner: the old face reached the new wall
                 for lst in self._pending.values():
                     confirmed += [p for _, p in lst]
             self._pending = {}
+            self._end_face(out, confirmed)
             self._face = face_id
-        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-        lam_b = np.asarray(move_dir_body, float)
-        lam_w = np.array([c * lam_b[0] - s * lam_b[1], s * lam_b[0] + c * lam_b[1]])
+            self._lam_w = lam_w
         touching = set(int(i) for i in idx)
         for g in list(self._pending):
             if g not in touching:         # left the face before confirming: edge roll-off
@@ -124,16 +187,93 @@ class ContactMapper:
             lst.append((along, p))
             while lst and lst[0][0] <= along - self.CONFIRM_M:
                 confirmed.append(lst.pop(0)[1])
-        return self._dedup(confirmed)
+        self._add_to_face(confirmed, out)
+        return self._dedup(out)
+
+    def _s(self, p: np.ndarray) -> float:
+        return float(p[:2] @ self._lam_w)
+
+    def _add_to_face(self, confirmed: list[np.ndarray], out: list[np.ndarray]) -> None:
+        """Confirmed points of the current face: keep its tail (and, while the previous
+        corner is unresolved, its head) held; release the rest."""
+        if not confirmed:
+            return
+        self._face_pts += confirmed
+        self._held += confirmed
+        for p in confirmed:
+            acc = self._acc.setdefault(self._cell(p), [np.zeros(3), 0])
+            acc[0] += p
+            acc[1] += 1
+        s_max = max(self._s(p) for p in self._face_pts)
+        if self._prev is not None:
+            pts = np.asarray(self._face_pts)[:, :2]
+            span = float(np.ptp(pts @ self._lam_w))
+            line = _fit_line(pts) if span >= self.LINE_M else None
+            if line is not None:
+                self._cut_corner(line, out)
+        if self._prev is None:
+            keep = [p for p in self._held if self._s(p) > s_max - self.TAIL_M]
+            out += _straight_filter([p for p in self._held if self._s(p) <= s_max - self.TAIL_M],
+                                    self._face_pts)
+            self._held = keep
+
+    def _end_face(self, out: list[np.ndarray], confirmed: list[np.ndarray]) -> None:
+        """The face ends: its held tail waits for the next face's line."""
+        self._add_to_face(confirmed, out)
+        if self._prev is not None:            # two corners in a row unresolved: let go
+            out += self._prev[2]
+            self._prev = None
+        pts = np.asarray(self._face_pts)[:, :2] if self._face_pts else np.zeros((0, 2))
+        line = _fit_line(pts) if len(pts) and np.ptp(pts @ self._lam_w) >= self.LINE_M \
+            else None
+        if line is not None and self._held:
+            self._prev = (line, self._lam_w, _straight_filter(self._held, self._face_pts, line))
+        else:
+            out += _straight_filter(self._held, self._face_pts)
+        self._held, self._face_pts = [], []
+
+    def _cut_corner(self, line: tuple[np.ndarray, np.ndarray], out: list[np.ndarray]) -> None:
+        """Both lines known: cut the old tail and the new head at their intersection."""
+        old_line, old_lam, old_tail = self._prev
+        self._prev = None
+        e = _intersect(old_line, line)
+        if e is None:
+            out += old_tail
+            return
+        s_e_old = float(e @ old_lam)
+        out += [p for p in old_tail if float(p[:2] @ old_lam) <= s_e_old + self.EDGE_MARGIN_M]
+        s_e_new = float(e @ self._lam_w)
+        self._held = [p for p in self._held if self._s(p) >= s_e_new - self.EDGE_MARGIN_M]
+        self._face_pts = [p for p in self._face_pts
+                          if self._s(p) >= s_e_new - self.EDGE_MARGIN_M]
+
+    def flush(self) -> np.ndarray:
+        """Release every held point (end of the mission)."""
+        out: list[np.ndarray] = []
+        if self._prev is not None:
+            out += self._prev[2]
+            self._prev = None
+        for lst in self._pending.values():
+            out += [p for _, p in lst]
+        self._pending = {}
+        out += self._held
+        self._held = []
+        return self._dedup(out)
+
+    def _cell(self, p: np.ndarray) -> tuple[int, int]:
+        grid = self.cfg.grid_m
+        return int(math.floor(p[0] / grid)), int(math.floor(p[1] / grid))
 
     def _dedup(self, pts: list[np.ndarray]) -> np.ndarray:
+        """One point per grid cell: the mean of the confirmed samples that fell in it (a
+        guard passes a 1 cm cell in several ticks), so the map's noise is below a sample's."""
         out = []
-        grid = self.cfg.grid_m
         for p in pts:
-            cell = (int(math.floor(p[0] / grid)), int(math.floor(p[1] / grid)))
+            cell = self._cell(p)
             if cell not in self.cells:
                 self.cells.add(cell)
-                out.append(p)
+                acc = self._acc.pop(cell, None)
+                out.append(acc[0] / acc[1] if acc is not None and acc[1] else p)
         return np.asarray(out).reshape(-1, 3)
 
 
@@ -163,6 +303,10 @@ class BlockMapper:
         b[:, 1] -= arm_len / 2
         self.corner_block = np.vstack([a, b])
         self.last_xy: np.ndarray | None = None
+
+    def flush(self) -> np.ndarray:
+        """Nothing is held back: blocks are mapped as they are placed."""
+        return np.zeros((0, 3))
 
     def update(self, *, pos_enu_m, yaw_rad, f_body_n, guard_f_body_n, bend_rad,
                contact_normal_body=None, corner=False, prev_contact_normal_body=None,
