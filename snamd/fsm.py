@@ -136,6 +136,7 @@ class SnamFsm:
         self.line_origin = np.zeros(2)
         self.line_dir = np.array([1.0, 0.0])
         self.carrot_s = 0.0
+        self._explore_limit_m: float | None = None
         self.sp_xy = np.zeros(2)
         self.yaw_sp = 0.0
         self.acc_ff = np.zeros(2)
@@ -185,6 +186,7 @@ class SnamFsm:
         self.line_origin = pos.copy()
         self.line_dir = direction / np.linalg.norm(direction)
         self.carrot_s = 0.0
+        self._explore_limit_m: float | None = None
         self._enter(State.EXPLORATION, t, events, why)
 
     def _start_traversal(self, t: float, cn: str, events: list[str], why: str) -> None:
@@ -235,10 +237,6 @@ class SnamFsm:
             self.progress_cells_since_recover += 1
             if self.progress_cells_since_recover >= 20:
                 self.recover_attempts = 0
-            if self.cn is not None:
-                rot = rot_body_to_world(yaw)
-                self.good_cn_world = rot @ AXES[self.cn]
-                self.good_lam_world = rot @ AXES[self.lam]
         else:
             self.no_progress_s += dt
 
@@ -300,6 +298,10 @@ class SnamFsm:
                     events.append(f"first contact at ({pos[0]:.3f}, {pos[1]:.3f})")
                 self._start_traversal(inp.t_s, cn, events, "force above f_0")
                 self._bumpless(pos, rot)
+            elif self._explore_limit_m is not None and \
+                    float((pos - self.line_origin) @ self.line_dir) > self._explore_limit_m:
+                self._start_recover(inp.t_s, pos, inp.yaw_rad, events,
+                                    "no wall where it was after a recovery")
             else:
                 s_proj = float((pos - self.line_origin) @ self.line_dir)
                 if self.frontier_advance:
@@ -401,6 +403,12 @@ class SnamFsm:
         th = self.th
         lam_axis = self.lam[1]
         new_cn = contact_normal_from_force(f, th.f_contact_n, lam_axis)
+        if not self.thesis_turning and self._past_end and new_cn == self.lam:
+            # the face ended under the leading guard and something is right ahead of it:
+            # the guard has dropped into a gap narrower than the vehicle (the thesis'
+            # drone stuck in a slot as wide as a guard). Hop over it.
+            self._start_recover(inp.t_s, pos, inp.yaw_rad, events, "guard caught in a gap")
+            return
         # a wall ahead along lambda: a concave corner (snamd ignores a force from behind)
         if new_cn is not None and new_cn != self.cn and (self.thesis_turning
                                                         or new_cn == self.lam):
@@ -429,16 +437,41 @@ class SnamFsm:
                     self._lead_touched, self._lead_lost_s = True, 0.0
                 elif self._lead_touched:
                     self._lead_lost_s += inp.dt_s
-                self._past_end = self._lead_touched and self._lead_lost_s >= th.contact_lost_s
+                # a held yaw twisted well away also says the leading guard lost its support
+                # (the trailing guard's moment alone turns the vehicle), even while the
+                # leading guard still touches something (the edge, or the far side of a gap)
+                # (clockwise: the trailing guard's moment; only on a face followed a while)
+                followed = self._face_start_xy is not None and \
+                    np.linalg.norm(pos - self._face_start_xy) >= self.GOOD_FACE_M
+                twisted = (self._yaw_hold is not None and self._lead_touched and followed
+                           and angle_diff(inp.yaw_rad, wrap_2pi(self._yaw_hold))
+                           < -self.TWIST_RAD)
+                self._twist_s = self._twist_s + inp.dt_s if twisted else 0.0
+                self._past_end = self._past_end or (
+                    self._lead_touched and self._lead_lost_s >= th.contact_lost_s) or (
+                    self._twist_s >= self.TWIST_S)
                 trail_touch = bool(gc[trail])
             else:
                 trail_touch = in_contact
-            if trail_touch:
-                self._edge_w = self._edge_from_guard(pos, rot, trail, inp.bend_rad,
+            lead_touch = gc is not None and bool(gc[self._leading_guard()])
+            if trail_touch or lead_touch:
+                # the edge is where the last guard to touch (the trailing one, normally)
+                # leaves the face
+                self._edge_guard = trail if trail_touch else self._leading_guard()
+                self._edge_w = self._edge_from_guard(pos, rot, self._edge_guard, inp.bend_rad,
                                                      settled and not self._past_end)
-            if settled and self.lost_s >= th.contact_lost_s and self._edge_w is not None:
-                self._start_pivot(inp, pos, events)
+            if settled and self.lost_s >= th.contact_lost_s:
+                if self._edge_w is not None:
+                    self._start_pivot(inp, pos, events)
+                else:
+                    self._start_recover(inp.t_s, pos, inp.yaw_rad, events, "contact lost")
                 return
+        if self._face_start_xy is None:
+            self._face_start_xy = pos.copy()
+        elif (self._face_frame is not None and not self._past_end
+              and np.linalg.norm(pos - self._face_start_xy) >= self.GOOD_FACE_M):
+            # a face followed this far is one to come back to after a recovery
+            self.good_cn_world, self.good_lam_world = self._face_frame
         adv = self._lambda_advance(self.ctl.traverse_speed_m_s, inp.dt_s, pos, rot)
         f_des = self.PAST_END_F_N if self._past_end else th.f_des_n
         self._contact_setpoint(pos, rot, f, adv, inp.dt_s, self.ctl.traverse_speed_m_s, f_des)
@@ -456,11 +489,14 @@ class SnamFsm:
         self._yaw_hold: float | None = None
         self._path: list[tuple[float, float]] = []
         self._edge_w: np.ndarray | None = None
+        self._edge_guard = self._trailing_guard() if self.cn else 0
         self._face_n: float | None = None
         self._face_frame: tuple[np.ndarray, np.ndarray] | None = None
         self._lead_touched = False
         self._lead_lost_s = 0.0
         self._past_end = False
+        self._twist_s = 0.0
+        self._face_start_xy: np.ndarray | None = None
         self.t_state = t
 
     def _edge_from_guard(self, pos: np.ndarray, rot: np.ndarray, guard: int,
@@ -512,7 +548,7 @@ class SnamFsm:
             self._path = []
         rot_h = rot_body_to_world(self._yaw_hold)
         lam_w, cn_w = rot_h @ AXES[self.lam], rot_h @ AXES[self.cn]
-        if in_contact:
+        if in_contact and not self._past_end:    # past the end the path says nothing
             self._path.append((float(pos @ lam_w), float(pos @ cn_w)))
         if len(self._path) >= 10:
             sv = np.asarray(self._path)
@@ -554,7 +590,7 @@ class SnamFsm:
         # the centre relative to the edge, in the body frame, as it is now (the pivot guard
         # may already have rolled some way round the edge: any rim point can be the pivot),
         # pressed 1 cm further onto the edge
-        guard = self._trailing_guard()
+        guard = self._edge_guard
         c_w = pos + rot0 @ self.geom.guard_centres_body_m()[guard]
         to_edge = p - c_w
         n = float(np.linalg.norm(to_edge))
@@ -565,6 +601,10 @@ class SnamFsm:
         events.append(f"wall ended: pivot about ({p[0]:.3f}, {p[1]:.3f})")
         self._start_turning(inp.t_s, -1.0, events, "wall ended")
 
+    GOOD_FACE_M = 0.2
+    TWIST_RAD = math.radians(10.0)
+    TWIST_S = 0.2
+    RECOVER_SEARCH_M = 0.6
     PIVOT_PRESS_M = 0.01
     PAST_END_F_N = 0.5
     PIVOT_PUSH_N = 0.6
@@ -594,9 +634,12 @@ class SnamFsm:
             # yaw), or presses the guard harder than the pivot does
             blocked = angle_diff(inp.yaw_rad, self.turn_yaw) > self.YAW_BLOCKED_RAD
             self._press_s = self._press_s + dt if f_n > th.f_turn_contact_n else 0.0
-            if blocked or self._press_s >= 0.3:
+            lead = inp.guard_contact is not None and bool(
+                inp.guard_contact[self._leading_guard()])
+            if blocked or lead or self._press_s >= 0.3:
                 self._start_traversal(inp.t_s, self.cn, events,
                                       "next face: yaw blocked" if blocked else
+                                      "next face: leading guard touches" if lead else
                                       "next face: force above f_psi0")
                 self._bumpless(pos, rot)
                 return
@@ -631,6 +674,8 @@ class SnamFsm:
             self.contact_adm.reset()
             self.cn = None
             self._start_exploration(inp.t_s, pos, cn_w, events, "recovered, back to the wall")
+            # the wall should be about where it was: searching much further is pointless
+            self._explore_limit_m = self.ms.recover_backoff_m + self.RECOVER_SEARCH_M
             return
         # hold the yaw; move the setpoint towards the target at most d_step ahead
         self.sp_xy = self.recover_target.copy()
