@@ -92,7 +92,10 @@ class ThresholdsConfig:
     f_turn_contact_n: float = num(1.6, 0.05, 50.0, "f_psi0: turning ends in contact")
     d_step_m: float = num(0.25, 0.01, 2.0, "frontier distance")
     f_des_n: float = num(1.25, 0.0, 50.0, "force held on the obstacle")
-    f_map_n: float = num(1.51, 0.0, 50.0, "mapping starts above")
+    # Table 1's f_map is 1.51 N, above the 1.25 N held in contact, so the thesis only starts
+    # mapping on force overshoots (profile thesis keeps it). snamd maps a contact held at
+    # f_des: 1.0 N, with the ContactMapper's per-guard threshold against noise.
+    f_map_n: float = num(1.0, 0.0, 50.0, "mapping starts above")
     f_map_stop_n: float = num(0.195, 0.0, 50.0, "mapping stops when both components below")
     f_release_n: float = num(0.4, 0.0, 50.0, "contact lost below (hysteresis)")
     turn_max_deg: float = num(180.0, 5.0, 360.0, "Tactile Turning gives up after")
@@ -199,7 +202,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     "thesis": {
         "filters": {"wrench_filter": "moving_average"},
         "wrench": {"source": "odometry"},
-        "thresholds": {"f_release_n": 1.5, "turn_max_deg": 180.0},
+        "thresholds": {"f_map_n": 1.51, "turn_max_deg": 180.0},
         "control": {"advance": "frontier", "turning_mode": "hold", "contact_adm_m": 1.0,
                     "contact_adm_d": 24.5, "contact_adm_k": 24.5, "force_feedforward": False},
         "mission": {"recover_enabled": False, "loop_closure_enabled": False},

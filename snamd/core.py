@@ -132,7 +132,8 @@ class Core:
                 bend_rad=bends, contact_normal_body=cn, corner=out.corner,
                 prev_contact_normal_body=pcn,
                 move_dir_body=AXES[out.move_dir] if out.move_dir else None,
-                face_id=out.face_id)
+                face_id=out.face_id,
+                guard_normal_body=arm_f.guard_normal_body if guard_f is not None else None)
             self.points_total += len(new_pts)
         if out.state == State.DONE and not self._flushed:
             new_pts = np.vstack([new_pts, self.flush_map()])

@@ -403,7 +403,9 @@ class SnamFsm:
         th = self.th
         lam_axis = self.lam[1]
         new_cn = contact_normal_from_force(f, th.f_contact_n, lam_axis)
-        if not self.thesis_turning and self._past_end and new_cn == self.lam:
+        followed = self._face_start_xy is not None and \
+            np.linalg.norm(pos - self._face_start_xy) >= self.GOOD_FACE_M
+        if not self.thesis_turning and self._past_end and followed and new_cn == self.lam:
             # the face ended under the leading guard and something is right ahead of it:
             # the guard has dropped into a gap narrower than the vehicle (the thesis'
             # drone stuck in a slot as wide as a guard). Hop over it.
@@ -475,8 +477,11 @@ class SnamFsm:
         adv = self._lambda_advance(self.ctl.traverse_speed_m_s, inp.dt_s, pos, rot)
         f_des = self.PAST_END_F_N if self._past_end else th.f_des_n
         self._contact_setpoint(pos, rot, f, adv, inp.dt_s, self.ctl.traverse_speed_m_s, f_des)
-        if self.thesis_turning or not settled:
-            self.yaw_sp = yaw_des          # compliant: conform to the wall (two-point contact)
+        if self.thesis_turning or (not settled and not self._after_pivot):
+            # compliant: conform to the wall (two-point contact). Not after a pivot: there
+            # the leading guard alone touches, at the edge, and the pivot has squared the
+            # vehicle to the new face already
+            self.yaw_sp = yaw_des
             self._yaw_hold = None
         else:
             self.yaw_sp = self._aligned_yaw(inp, pos, in_contact)
@@ -495,6 +500,7 @@ class SnamFsm:
         self._lead_touched = False
         self._lead_lost_s = 0.0
         self._past_end = False
+        self._after_pivot = False
         self._twist_s = 0.0
         self._face_start_xy: np.ndarray | None = None
         self.t_state = t
@@ -556,8 +562,9 @@ class SnamFsm:
             if span >= self.ALIGN_SPAN_M:
                 slope = np.polyfit(sv[:, 0] - sv[0, 0], sv[:, 1], 1)[0]
                 alpha = math.atan(float(slope))
-                if abs(alpha) > math.radians(1.0):
-                    self._yaw_target = self._yaw_hold - alpha
+                if abs(alpha) > math.radians(2.0):
+                    lim = math.radians(8.0)
+                    self._yaw_target = self._yaw_hold - min(max(alpha, -lim), lim)
                 self._path = []
         step = self.ALIGN_RATE_RAD_S * inp.dt_s
         self._yaw_hold += min(max(self._yaw_target - self._yaw_hold, -step), step)
@@ -571,7 +578,7 @@ class SnamFsm:
         return self._yaw_hold + self._yaw_int
 
     YAW_I_PER_S = 0.7
-    ALIGN_SPAN_M = 0.15
+    ALIGN_SPAN_M = 0.25
     ALIGN_RATE_RAD_S = 0.15
 
     def _start_pivot(self, inp: FsmInput, pos: np.ndarray, events: list[str]) -> None:
@@ -606,7 +613,7 @@ class SnamFsm:
     TWIST_S = 0.2
     RECOVER_SEARCH_M = 0.6
     PIVOT_PRESS_M = 0.01
-    PAST_END_F_N = 0.5
+    PAST_END_F_N = 0.8
     PIVOT_PUSH_N = 0.6
     YAW_BLOCKED_RAD = math.radians(8.0)
 
@@ -641,6 +648,7 @@ class SnamFsm:
                                       "next face: yaw blocked" if blocked else
                                       "next face: leading guard touches" if lead else
                                       "next face: force above f_psi0")
+                self._after_pivot = True
                 self._bumpless(pos, rot)
                 return
         if self.turned_rad >= math.radians(th.turn_max_deg):

@@ -33,8 +33,8 @@ class Mapper(Protocol):
                guard_f_body_n: np.ndarray | None, bend_rad: np.ndarray | None,
                contact_normal_body: np.ndarray | None, corner: bool,
                prev_contact_normal_body: np.ndarray | None,
-               move_dir_body: np.ndarray | None = None, face_id: int | None = None
-               ) -> np.ndarray:
+               move_dir_body: np.ndarray | None = None, face_id: int | None = None,
+               guard_normal_body: np.ndarray | None = None) -> np.ndarray:
         """New map points (N, 3) for this tick."""
         ...
 
@@ -133,7 +133,9 @@ class ContactMapper:
         self._acc: dict[tuple[int, int], list] = {}
 
     def contact_points_body(self, f_body_n: np.ndarray, guard_f_body_n: np.ndarray | None,
-                            bend_rad: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+                            bend_rad: np.ndarray | None,
+                            guard_normal_body: np.ndarray | None = None
+                            ) -> tuple[np.ndarray, np.ndarray]:
         """(guard indices (K,), contact points (K, 2)) on the guard rims, body frame."""
         g = self.geom
         bends = None if bend_rad is None else np.where(np.isfinite(bend_rad), bend_rad, 0.0)
@@ -143,8 +145,11 @@ class ContactMapper:
             for i, fi in enumerate(guard_f_body_n):
                 n = float(np.linalg.norm(fi))
                 if n >= max(self.cfg.min_guard_force_n, 1e-9):
+                    # the touching point is along the contact *normal* (the force also
+                    # carries the sliding friction, which tilts it)
+                    d = fi / n if guard_normal_body is None else guard_normal_body[i]
                     idx.append(i)
-                    pts.append(centres[i] - g.guard_radius_m * fi / n)
+                    pts.append(centres[i] - g.guard_radius_m * d)
             return np.asarray(idx, int), np.asarray(pts).reshape(-1, 2)
         n = float(np.linalg.norm(f_body_n))
         if n < self.min_force_n:
@@ -156,8 +161,9 @@ class ContactMapper:
 
     def update(self, *, pos_enu_m, yaw_rad, f_body_n, guard_f_body_n, bend_rad,
                contact_normal_body=None, corner=False, prev_contact_normal_body=None,
-               move_dir_body=None, face_id=None) -> np.ndarray:
-        idx, pts_b = self.contact_points_body(f_body_n, guard_f_body_n, bend_rad)
+               move_dir_body=None, face_id=None, guard_normal_body=None) -> np.ndarray:
+        idx, pts_b = self.contact_points_body(f_body_n, guard_f_body_n, bend_rad,
+                                              guard_normal_body)
         pos = np.asarray(pos_enu_m, float).copy()
         if self.cfg.height_m != 0.0:
             pos[2] = self.cfg.height_m
@@ -310,7 +316,7 @@ class BlockMapper:
 
     def update(self, *, pos_enu_m, yaw_rad, f_body_n, guard_f_body_n, bend_rad,
                contact_normal_body=None, corner=False, prev_contact_normal_body=None,
-               move_dir_body=None, face_id=None) -> np.ndarray:
+               move_dir_body=None, face_id=None, guard_normal_body=None) -> np.ndarray:
         if contact_normal_body is None:
             return np.zeros((0, 3))
         pos = np.asarray(pos_enu_m, float).copy()

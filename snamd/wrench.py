@@ -57,6 +57,7 @@ class ArmForces:
     f_body_n: np.ndarray          # (2,) sum over guards
     cov_body_n2: np.ndarray       # (2, 2)
     guard_f_body_n: np.ndarray    # (n, 2) per guard (zeros when not in contact)
+    guard_normal_body: np.ndarray  # (n, 2) unit normal d of each touching guard's contact
     bend_rad: np.ndarray          # (n,) bend minus neutral, NaN for a missing arm
     in_contact: np.ndarray        # (n,) bool
     n_ok: int                     # arms with a valid sample
@@ -92,6 +93,7 @@ def arm_spring_forces(geom: VehicleGeometry, bend_rad: np.ndarray, cfg: WrenchCo
     """
     n = geom.n_arms
     guard_f = np.zeros((n, 2))
+    normals = np.zeros((n, 2))
     in_contact = np.zeros(n, dtype=bool)
     ok = np.isfinite(bend_rad)
     b0 = np.where(ok, bend_rad, 0.0)
@@ -133,11 +135,13 @@ def arm_spring_forces(geom: VehicleGeometry, bend_rad: np.ndarray, cfg: WrenchCo
         if normal <= 0.0:
             continue
         guard_f[i] = normal * direction
+        normals[i] = d
         in_contact[i] = True
         perp = np.array([-d[1], d[0]])
         sig_along = cfg.arm_sigma_n * geom.lever_m / abs(denom)
         cov += sig_along**2 * np.outer(d, d) + cfg.arm_perp_sigma_n**2 * np.outer(perp, perp)
-    return ArmForces(guard_f.sum(axis=0), cov, guard_f, bend_rad, in_contact, int(ok.sum()))
+    return ArmForces(guard_f.sum(axis=0), cov, guard_f, normals, bend_rad, in_contact,
+                     int(ok.sum()))
 
 
 class OdometryResidual:
