@@ -99,7 +99,7 @@ class ThresholdsConfig:
     f_map_stop_n: float = num(0.195, 0.0, 50.0, "mapping stops when both components below")
     f_release_n: float = num(0.4, 0.0, 50.0, "contact lost below (hysteresis)")
     turn_max_deg: float = num(180.0, 5.0, 360.0, "Tactile Turning gives up after")
-    turn_min_deg: float = num(25.0, 0.0, 180.0, "rounding a corner ends in contact only after")
+    turn_min_deg: float = num(40.0, 0.0, 180.0, "pivoting on an edge ends in contact only after")
     contact_settle_s: float = num(1.0, 0.0, 10.0, "a loss of contact this soon is a bounce")
     contact_lost_s: float = num(0.1, 0.0, 5.0, "force below f_release this long = wall ended")
 

@@ -198,6 +198,7 @@ class SnamFsm:
 
     def _start_turning(self, t: float, sign: float, events: list[str], why: str) -> None:
         self._press_s = 0.0
+        self._blocked_s = 0.0
         self.turn_sign = sign
         self.turned_rad = 0.0
         self.turn_yaw = self.yaw_adm.value_unwrapped
@@ -615,7 +616,7 @@ class SnamFsm:
     PIVOT_PRESS_M = 0.01
     PAST_END_F_N = 0.8
     PIVOT_PUSH_N = 0.6
-    YAW_BLOCKED_RAD = math.radians(8.0)
+    YAW_BLOCKED_RAD = math.radians(10.0)
 
     def _turn(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
               dt: float, events: list[str]) -> None:
@@ -639,7 +640,9 @@ class SnamFsm:
         if self.turned_rad >= math.radians(th.turn_min_deg):
             # the next face stops the rotation about the edge (the body lags the commanded
             # yaw), or presses the guard harder than the pivot does
-            blocked = angle_diff(inp.yaw_rad, self.turn_yaw) > self.YAW_BLOCKED_RAD
+            lagging = angle_diff(inp.yaw_rad, self.turn_yaw) > self.YAW_BLOCKED_RAD
+            self._blocked_s = self._blocked_s + dt if lagging else 0.0
+            blocked = self._blocked_s >= 0.3
             self._press_s = self._press_s + dt if f_n > th.f_turn_contact_n else 0.0
             lead = inp.guard_contact is not None and bool(
                 inp.guard_contact[self._leading_guard()])

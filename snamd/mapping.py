@@ -66,20 +66,22 @@ def _off_line_m(pts: np.ndarray, line: tuple[np.ndarray, np.ndarray]) -> np.ndar
 
 def _straight_filter(pts: list[np.ndarray], face_pts: list[np.ndarray],
                      line: tuple[np.ndarray, np.ndarray] | None = None) -> list[np.ndarray]:
-    """On a straight face (residual below 2.5 mm), drop points more than 3 sigma (at least
-    4 mm) off its line: sensor outliers, not wall. Curved faces are left alone."""
+    """On a long straight face, drop points more than ``OFF_LINE_M`` off its line: what the
+    sensors got wrong, not wall. A face is straight when its points' spread across the
+    fitted line is under 3 % of their length (a wall, not a curve)."""
     if not pts or len(face_pts) < 10:
         return pts
-    fp = np.asarray(face_pts)
-    line = line or _fit_line(fp[:, :2])
-    if line is None:
+    fp = np.asarray(face_pts)[:, :2]
+    c = fp.mean(axis=0)
+    _, sv, vt = np.linalg.svd(fp - c, full_matrices=False)
+    length = float(np.ptp((fp - c) @ vt[0]))
+    if length < 0.3 or sv[1] / max(sv[0], 1e-12) > 0.03:
         return pts
-    sigma = float(np.sqrt(np.mean(_off_line_m(fp, line) ** 2)))
-    if sigma > 0.0025:
-        return pts
-    off = _off_line_m(np.asarray(pts), line)
-    lim = max(0.004, 3.0 * sigma)
-    return [p for p, o in zip(pts, off, strict=True) if o <= lim]
+    off = _off_line_m(np.asarray(pts), line or (c, vt[0]))
+    return [p for p, o in zip(pts, off, strict=True) if o <= OFF_LINE_M]
+
+
+OFF_LINE_M = 0.006
 
 
 def _intersect(l1: tuple[np.ndarray, np.ndarray], l2: tuple[np.ndarray, np.ndarray]
