@@ -98,22 +98,14 @@ def sim_config_from_dict(data: dict[str, Any] | None) -> SimConfig:
 
 def load_sim_config(path: str | None) -> SimConfig:
     """A simulator YAML file (or the defaults when ``path`` is None); one-line errors."""
-    from pathlib import Path
-
-    import yaml
-
-    from snamd.config import ConfigError
+    from snamd.config import ConfigError, read_yaml
 
     if path is None:
         return SimConfig()
-    p = Path(path)
-    try:
-        data = yaml.safe_load(p.read_text())
-    except OSError as e:
-        raise ConfigError(f"{p}: cannot read sim config ({e.strerror or e})") from None
-    except yaml.YAMLError:
-        raise ConfigError(f"{p}: is not valid YAML") from None
+    data = read_yaml(path, "sim config")
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
     try:
         return sim_config_from_dict(data or {})
     except ConfigError as e:
-        raise ConfigError(f"{p}: {e}") from None
+        raise ConfigError(f"{path}: {e}") from None

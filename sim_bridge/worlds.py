@@ -28,7 +28,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
+
+from snamd.config import read_yaml
 
 WORLDS_DIR = Path(__file__).resolve().parent / "worlds"
 DEFAULT_WALL_THICKNESS_M = 0.01
@@ -268,7 +269,7 @@ def _world_from_dict(data: Any) -> World:
 def resolve_world_path(name_or_path: str | Path) -> Path:
     """A bundled world by NAME, or a path to a YAML file."""
     p = Path(name_or_path)
-    if p.suffix in (".yaml", ".yml") or p.exists():
+    if p.suffix in (".yaml", ".yml") or p.is_file() or len(p.parts) > 1:
         return p
     return WORLDS_DIR / f"{name_or_path}.yaml"
 
@@ -282,13 +283,6 @@ def load_world(name_or_path: str | Path) -> World:
     if not p.exists():
         raise WorldError(f"{name_or_path}: no such world file (bundled: "
                          f"{', '.join(bundled_worlds())})")
-    try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" line {mark.line + 1}" if mark else ""
-        raise WorldError(f"{p}:{where} is not valid YAML") from None
-    except OSError as e:
-        raise WorldError(f"{p}: cannot read ({e.strerror or e})") from None
+    data = read_yaml(p, "world file", WorldError)
     w = world_from_dict(data, str(p))
     return World(w.name, w.start_xy_m, w.start_yaw_rad, w.obstacles, str(p))

@@ -6,11 +6,13 @@ in its metadata; an unknown key, a wrong type or an out-of-range value raises
 
 Two profiles share one schema:
 
-* ``thesis`` - the 2023 thesis as written (50-sample moving average on the wrench, a = 0.1
-  low-pass on the yaw rate, the same threshold to enter and leave contact, the
-  ``BlockMapper``, no Recover state and no loop closure).
-* ``snamd`` (default) - our improvements: a Kalman-fused wrench with no moving-average lag,
-  contact hysteresis, the ``ContactMapper``, Recover and loop closure.
+* ``thesis`` - the 2023 thesis as written (the odometry-residual wrench with the 50-sample
+  moving average, a = 0.1 low-pass on the yaw rate, the lab's contact admittance with
+  position setpoints only, setpoints d_step ahead, yaw-rate-triggered turning, mapping above
+  1.51 N with the ``BlockMapper``, no Recover state and no loop closure).
+* ``snamd`` (default) - our improvements: a Kalman-fused wrench (odometry residual + arm
+  springs) with no moving-average lag, contact hysteresis, force feed-forward, edge pivots,
+  the ``ContactMapper``, Recover and loop closure.
 
 A user file only states what differs from its profile: ``load_config`` starts from the
 profile's defaults and overlays the file.
@@ -237,13 +239,19 @@ def _convert(value: Any, f: dataclasses.Field, tp: Any, key: str) -> Any:
         return value
     if tp in (int, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
-        if tp is int and float(value) != int(value):
-            raise ConfigError(f"{key}: expected a whole number, got {value!r}")
-        v = tp(value)
-        if not math.isfinite(v):
-            raise ConfigError(f"{key}: must be finite, got {value!r}")
+            lo, hi = md.get("range", (-math.inf, math.inf))
+            raise ConfigError(f"{key}: expected a number in [{lo:g}, {hi:g}], got {value!r}")
         lo, hi = md.get("range", (-math.inf, math.inf))
+        allowed = f"allowed [{lo:g}, {hi:g}]"
+        try:
+            fv = float(value)
+        except OverflowError:
+            raise ConfigError(f"{key}: {str(value)[:20]}... is out of range ({allowed})") from None
+        if not math.isfinite(fv):
+            raise ConfigError(f"{key}: must be finite, got {value!r} ({allowed})")
+        if tp is int and fv != int(fv):
+            raise ConfigError(f"{key}: expected a whole number, got {value!r} ({allowed})")
+        v = tp(value)
         if not lo <= v <= hi:
             raise ConfigError(f"{key}: {value!r} is out of range [{lo:g}, {hi:g}]")
         return v
@@ -255,10 +263,16 @@ def _convert(value: Any, f: dataclasses.Field, tp: Any, key: str) -> Any:
         out = []
         for i, item in enumerate(value):
             if isinstance(item, bool) or not isinstance(item, (int, float)):
-                raise ConfigError(f"{key}[{i}]: expected a number, got {item!r}")
-            if not (math.isfinite(item) and lo <= item <= hi):
-                raise ConfigError(f"{key}[{i}]: {item!r} is out of range [{lo:g}, {hi:g}]")
-            out.append(float(item))
+                raise ConfigError(f"{key}[{i}]: expected a number in [{lo:g}, {hi:g}], "
+                                  f"got {item!r}")
+            try:
+                fi = float(item)
+            except OverflowError:
+                fi = math.inf
+            if not (math.isfinite(fi) and lo <= fi <= hi):
+                shown = repr(item) if math.isfinite(fi) else str(item)[:20]
+                raise ConfigError(f"{key}[{i}]: {shown} is out of range [{lo:g}, {hi:g}]")
+            out.append(fi)
         return tuple(out)
     raise ConfigError(f"{key}: unsupported type {_type_name(tp)}")  # pragma: no cover
 
@@ -268,7 +282,8 @@ def _build(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for k in data:
         if k not in fields:
-            where = f"{prefix}.{k}" if prefix else str(k)
+            name = k if isinstance(k, str) and k.isprintable() else repr(k)
+            where = f"{prefix}.{name}" if prefix else name
             raise ConfigError(f"{where}: unknown key (allowed: {', '.join(fields)})")
     kwargs = {}
     for name, f in fields.items():
@@ -323,21 +338,28 @@ def config_from_dict(data: dict[str, Any] | None, profile: str | None = None) ->
     return cfg
 
 
+def read_yaml(path: str | Path, what: str = "config",
+              error: type[ValueError] = ConfigError) -> Any:
+    """Parse a YAML file; an unreadable file or bad YAML is one line naming file and line."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise error(f"{p}: cannot read {what} ({e.strerror or e})") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark else ""
+        raise error(f"{p}:{where} is not valid YAML") from None
+
+
 def load_config(path: str | Path | None, profile: str | None = None) -> SnamConfig:
     """Load a YAML file (or just the profile when ``path`` is None)."""
     if path is None:
         return config_from_dict({}, profile)
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as e:
-        raise ConfigError(f"{p}: cannot read config ({e.strerror or e})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" line {mark.line + 1}" if mark else ""
-        raise ConfigError(f"{p}:{where} is not valid YAML") from None
+    data = read_yaml(p)
     if data is None:
         data = {}
     if not isinstance(data, dict):

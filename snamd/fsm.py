@@ -22,8 +22,9 @@ disagree, the text and the lab's behaviour win, and it is said here):
   the pseudo-code does would reverse the turn on the second tick, since the commanded
   0.26 rad/s is below the 0.4 rad/s threshold). It ends above f_psi0 or after about
   180 deg (the text; the lab's code stopped at about 80 deg).
-* Tactile Traversal (Alg. 3): C_n updated only from a force along the lambda axis (a new
-  wall ahead, i.e. a concave corner), lambda from the table, setpoint d_step along lambda
+* Tactile Traversal (Alg. 3): C_n updated only from a force along the lambda axis from a
+  new wall *ahead* (a concave corner; the pseudo-code's test of the other sign is dropped,
+  see ``_traverse``), lambda from the table, setpoint d_step along lambda
   from the current position and the interaction controller (eq 3.9) along C_n holding
   f_des; a yaw-rate spike enters Tactile Turning.
 
@@ -33,17 +34,39 @@ The ``snamd`` profile keeps those states and adds:
   ``contact_lost_s`` (the lab's code used the same 1.5 N while holding 1.25 N);
 * a moving carrot along lambda at ``traverse_speed_m_s`` instead of a setpoint always
   d_step ahead, so the speed does not depend on the autopilot's position gain;
-* rounding outer corners: when the wall ends (contact lost after the settle time) or the
-  yaw rate spikes, Tactile Turning yaws clockwise at psi_dot_c while the carrot moves along
-  lambda at the speed a pivot about the corner needs and the interaction controller keeps
-  the guard on the corner; it ends when the force along C_n exceeds f_psi0 again (the next
-  face) after at least ``turn_min_deg``, or gives up at ``turn_max_deg`` -> Recover;
+* a held yaw in Traversal after the settle time (turned only by the wall's direction as
+  measured from the path), so a single guard's moment does not spin the vehicle;
+* pivoting on outer corners: the leading guard leaves the face at its end, the vehicle
+  slides on with a light touch until the trailing guard leaves it too (contact lost), then
+  Tactile Turning turns clockwise at psi_dot_c about the edge (the face line one guard
+  radius from that guard's centre), the guard pressed on it, with velocity and yaw-rate
+  feed-forward; it ends when the next face touches the leading guard, stops the turn or
+  presses harder than f_psi0, after at least ``turn_min_deg``; past ``turn_max_deg`` ->
+  Recover. snamd does not use the yaw-rate trigger: it does not wait for the spin;
 * Recover: no new ground covered for ``stuck_time_s`` of traversal -> back away from the
   wall, slide ``recover_skip_m`` along the last good lambda past the trap, explore towards
   the wall again. After ``recover_max_attempts`` failures in a row -> Done (stuck gave up);
 * loop closure: back within ``loop_tolerance_m`` of the first contact position after at
   least ``loop_min_travel_m`` in contact -> Done (loop closed);
 * explicit end reasons (loop closed, max time, stuck gave up, fault, stopped).
+
+Facts from the thesis lab's code that the thesis leaves out, and what is done with them:
+
+* contact declared above f_0 = 1.5 N while Traversal holds only 1.25 N: used; snamd adds the
+  release hysteresis (``f_release_n`` 0.4 N for ``contact_lost_s``) the lab lacked;
+* mapping starts above f_map = 1.51 N, stops when both components fall below 0.195 N: the
+  stop rule is used by both profiles; the thesis profile keeps 1.51 N, snamd starts at
+  1.0 N (a contact held at 1.25 N must map; 1.51 N only maps on overshoots), and its
+  ContactMapper gates each guard at 0.35 N against IMU noise;
+* Tactile Turning entered on the filtered yaw rate crossing 0.4 rad/s, one sign only: the
+  thesis profile tests both signs (|psi_dot|); snamd does not wait for the spin at all;
+* turning at 15 deg/s for at most ~80 deg (the text: 0.26 rad/s, ~180 deg): the thesis
+  profile follows the text (Table 1's 0.26 rad/s, 180 deg); snamd pivots at 0.26 rad/s and
+  gives up at ``turn_max_deg``;
+* contact admittance m = 1, k = b = 24.5 and a critically damped yaw admittance with
+  wn = 10 rad/s: the thesis profile uses both; snamd keeps the yaw admittance and uses a
+  softer contact admittance plus force feed-forward (see snamd/config.py ControlConfig);
+* setpoints at 25 Hz: both profiles send them at the 50 Hz control rate.
 """
 
 from __future__ import annotations
@@ -132,6 +155,7 @@ class SnamFsm:
         self.cn: str | None = None
         self.lam: str | None = None
         self.end_reason: EndReason | None = None
+        self._hold_here = False
         # exploration line (world)
         self.line_origin = np.zeros(2)
         self.line_dir = np.array([1.0, 0.0])
@@ -153,6 +177,7 @@ class SnamFsm:
         self._pivot_yaw0 = 0.0
         self._pivot_guard = 0
         self._yaw_target = 0.0
+        self._path_frame = (np.array([0.0, 1.0]), np.array([1.0, 0.0]))
         self._yaw_int = 0.0
         # progress, recover, loop closure
         self.visited: set[tuple[int, int]] = set()
@@ -246,6 +271,8 @@ class SnamFsm:
         """End the mission from outside: hold where the vehicle last was."""
         events: list[str] = []
         if self.state != State.DONE:
+            if self.last_xy is None:      # never stepped: hold wherever the next step is
+                self._hold_here = True
             pos = self.last_xy if self.last_xy is not None else self.sp_xy
             self._finish(reason, t_s, events, pos)
         return events
@@ -265,6 +292,10 @@ class SnamFsm:
     def step(self, inp: FsmInput) -> FsmOutput:
         events: list[str] = []
         pos = np.asarray(inp.pos_xy_m, float)
+        if self._hold_here:
+            self._hold_here = False
+            self.sp_xy, self.yaw_sp = pos.copy(), wrap_2pi(inp.yaw_rad)
+            self.last_xy = pos.copy()
         if self.state == State.IDLE:
             events += self.start(inp.t_s, pos, inp.yaw_rad)
         dt = inp.dt_s
@@ -412,9 +443,11 @@ class SnamFsm:
             # drone stuck in a slot as wide as a guard). Hop over it.
             self._start_recover(inp.t_s, pos, inp.yaw_rad, events, "guard caught in a gap")
             return
-        # a wall ahead along lambda: a concave corner (snamd ignores a force from behind)
-        if new_cn is not None and new_cn != self.cn and (self.thesis_turning
-                                                        or new_cn == self.lam):
+        # a wall ahead along lambda: a concave corner. Algorithm 3 also tests the other
+        # sign (a force from behind); both profiles ignore it: with the thesis' 50-sample
+        # moving average the old wall, now behind, is still in the filter and flips C_n
+        # back on the next tick (15 flips in 0.28 s were measured).
+        if new_cn is not None and new_cn != self.cn and new_cn == self.lam:
             events.append(f"contact normal {self.cn} -> {new_cn} (concave corner)")
             self.cn, self.lam = new_cn, MOVE_DIRECTION[new_cn]
             self._reset_traversal(inp.t_s)
@@ -478,10 +511,9 @@ class SnamFsm:
         adv = self._lambda_advance(self.ctl.traverse_speed_m_s, inp.dt_s, pos, rot)
         f_des = self.PAST_END_F_N if self._past_end else th.f_des_n
         self._contact_setpoint(pos, rot, f, adv, inp.dt_s, self.ctl.traverse_speed_m_s, f_des)
-        if self.thesis_turning or (not settled and not self._after_pivot):
-            # compliant: conform to the wall (two-point contact). Not after a pivot: there
-            # the leading guard alone touches, at the edge, and the pivot has squared the
-            # vehicle to the new face already
+        if self.thesis_turning or not settled:
+            # compliant: conform to the wall (two-point contact), also after a pivot, which
+            # may end with the leading guard on the next face before the vehicle is square
             self.yaw_sp = yaw_des
             self._yaw_hold = None
         else:
@@ -501,7 +533,6 @@ class SnamFsm:
         self._lead_touched = False
         self._lead_lost_s = 0.0
         self._past_end = False
-        self._after_pivot = False
         self._twist_s = 0.0
         self._face_start_xy: np.ndarray | None = None
         self.t_state = t
@@ -553,8 +584,12 @@ class SnamFsm:
             self._yaw_target = self._yaw_hold
             self._yaw_int = 0.0
             self._path = []
-        rot_h = rot_body_to_world(self._yaw_hold)
-        lam_w, cn_w = rot_h @ AXES[self.lam], rot_h @ AXES[self.cn]
+        if not self._path:
+            # the path's frame is fixed while it is recorded: axes turning with the held yaw
+            # would turn about the world origin and fake a slope of |pos| x (yaw change)
+            rot_h = rot_body_to_world(self._yaw_target)
+            self._path_frame = (rot_h @ AXES[self.lam], rot_h @ AXES[self.cn])
+        lam_w, cn_w = self._path_frame
         if in_contact and not self._past_end:    # past the end the path says nothing
             self._path.append((float(pos @ lam_w), float(pos @ cn_w)))
         if len(self._path) >= 10:
@@ -565,7 +600,7 @@ class SnamFsm:
                 alpha = math.atan(float(slope))
                 if abs(alpha) > math.radians(2.0):
                     lim = math.radians(8.0)
-                    self._yaw_target = self._yaw_hold - min(max(alpha, -lim), lim)
+                    self._yaw_target = self._yaw_target - min(max(alpha, -lim), lim)
                 self._path = []
         step = self.ALIGN_RATE_RAD_S * inp.dt_s
         self._yaw_hold += min(max(self._yaw_target - self._yaw_hold, -step), step)
@@ -651,7 +686,6 @@ class SnamFsm:
                                       "next face: yaw blocked" if blocked else
                                       "next face: leading guard touches" if lead else
                                       "next face: force above f_psi0")
-                self._after_pivot = True
                 self._bumpless(pos, rot)
                 return
         if self.turned_rad >= math.radians(th.turn_max_deg):

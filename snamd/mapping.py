@@ -47,15 +47,43 @@ def _to_world(pos: np.ndarray, yaw: float, pts_b: np.ndarray) -> np.ndarray:
     return np.stack([x, y, np.broadcast_to(z, x.shape)], axis=1)
 
 
-def _fit_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """(centroid, unit direction) of a straight run of points, or None if too short."""
-    if len(pts) < 5:
-        return None
-    c = pts.mean(axis=0)
-    _, sv, vt = np.linalg.svd(pts - c, full_matrices=False)
-    if sv[0] < 1e-9 or (len(sv) > 1 and sv[1] / sv[0] > 0.2):
-        return None
-    return c, vt[0]
+class _LineAcc:
+    """Running principal line of a face's points: O(1) per point (the hot path)."""
+
+    def __init__(self, lam_w: np.ndarray | None = None):
+        self.lam_w = lam_w
+        self.n = 0
+        self.sx = self.sy = self.sxx = self.sxy = self.syy = 0.0
+        self.smin, self.smax = math.inf, -math.inf
+
+    def add(self, p: np.ndarray) -> None:
+        x, y = float(p[0]), float(p[1])
+        self.n += 1
+        self.sx += x
+        self.sy += y
+        self.sxx += x * x
+        self.sxy += x * y
+        self.syy += y * y
+        if self.lam_w is not None:
+            s = x * self.lam_w[0] + y * self.lam_w[1]
+            self.smin, self.smax = min(self.smin, s), max(self.smax, s)
+
+    @property
+    def span(self) -> float:
+        return self.smax - self.smin if self.n else 0.0
+
+    def fit(self) -> tuple[tuple[np.ndarray, np.ndarray], float] | None:
+        """((centroid, unit direction), spread across / spread along), or None."""
+        if self.n < 5:
+            return None
+        cx, cy = self.sx / self.n, self.sy / self.n
+        cov = np.array([[self.sxx / self.n - cx * cx, self.sxy / self.n - cx * cy],
+                        [self.sxy / self.n - cx * cy, self.syy / self.n - cy * cy]])
+        w, v = np.linalg.eigh(cov)
+        if w[1] <= 1e-12:
+            return None
+        ratio = math.sqrt(max(w[0], 0.0) / w[1])
+        return (np.array([cx, cy]), v[:, 1]), ratio
 
 
 def _off_line_m(pts: np.ndarray, line: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -64,20 +92,16 @@ def _off_line_m(pts: np.ndarray, line: tuple[np.ndarray, np.ndarray]) -> np.ndar
     return np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0])
 
 
-def _straight_filter(pts: list[np.ndarray], face_pts: list[np.ndarray],
-                     line: tuple[np.ndarray, np.ndarray] | None = None) -> list[np.ndarray]:
+def _straight_filter(pts: list[np.ndarray], face: _LineAcc) -> list[np.ndarray]:
     """On a long straight face, drop points more than ``OFF_LINE_M`` off its line: what the
     sensors got wrong, not wall. A face is straight when its points' spread across the
-    fitted line is under 3 % of their length (a wall, not a curve)."""
-    if not pts or len(face_pts) < 10:
+    fitted line is under 3 % of their spread along it (a wall, not a curve)."""
+    if not pts or face.n < 10 or face.span < 0.3:
         return pts
-    fp = np.asarray(face_pts)[:, :2]
-    c = fp.mean(axis=0)
-    _, sv, vt = np.linalg.svd(fp - c, full_matrices=False)
-    length = float(np.ptp((fp - c) @ vt[0]))
-    if length < 0.3 or sv[1] / max(sv[0], 1e-12) > 0.03:
+    fit = face.fit()
+    if fit is None or fit[1] > 0.03:
         return pts
-    off = _off_line_m(np.asarray(pts), line or (c, vt[0]))
+    off = _off_line_m(np.asarray(pts), fit[0])
     return [p for p, o in zip(pts, off, strict=True) if o <= OFF_LINE_M]
 
 
@@ -129,7 +153,9 @@ class ContactMapper:
         # current face: its direction, its points (for its line), and held points
         self._lam_w: np.ndarray | None = None
         self._face_pts: list[np.ndarray] = []
+        self._line = _LineAcc()
         self._held: list[np.ndarray] = []         # this face's tail, not yet released
+        self._held_s: list[float] = []            # their positions along lambda
         self._head_open = False                   # this face's head waits for a cut too
         self._prev: tuple[tuple[np.ndarray, np.ndarray], np.ndarray, list] | None = None
         self._acc: dict[tuple[int, int], list] = {}
@@ -185,6 +211,7 @@ class ContactMapper:
             self._end_face(out, confirmed)
             self._face = face_id
             self._lam_w = lam_w
+            self._line = _LineAcc(lam_w)
         touching = set(int(i) for i in idx)
         for g in list(self._pending):
             if g not in touching:         # left the face before confirming: edge roll-off
@@ -208,22 +235,25 @@ class ContactMapper:
             return
         self._face_pts += confirmed
         self._held += confirmed
+        self._held_s += [self._s(p) for p in confirmed]
         for p in confirmed:
+            self._line.add(p)
             acc = self._acc.setdefault(self._cell(p), [np.zeros(3), 0])
             acc[0] += p
             acc[1] += 1
-        s_max = max(self._s(p) for p in self._face_pts)
-        if self._prev is not None:
-            pts = np.asarray(self._face_pts)[:, :2]
-            span = float(np.ptp(pts @ self._lam_w))
-            line = _fit_line(pts) if span >= self.LINE_M else None
-            if line is not None:
-                self._cut_corner(line, out)
+        if self._prev is not None and self._line.span >= self.LINE_M:
+            fit = self._line.fit()
+            if fit is not None and fit[1] <= 0.2:
+                self._cut_corner(fit[0], out)
         if self._prev is None:
-            keep = [p for p in self._held if self._s(p) > s_max - self.TAIL_M]
-            out += _straight_filter([p for p in self._held if self._s(p) <= s_max - self.TAIL_M],
-                                    self._face_pts)
-            self._held = keep
+            edge = self._line.smax - self.TAIL_M
+            if self._held_s and min(self._held_s) <= edge:
+                out += _straight_filter([p for p, sp in zip(self._held, self._held_s,
+                                                            strict=True) if sp <= edge],
+                                        self._line)
+                keep = [i for i, sp in enumerate(self._held_s) if sp > edge]
+                self._held = [self._held[i] for i in keep]
+                self._held_s = [self._held_s[i] for i in keep]
 
     def _end_face(self, out: list[np.ndarray], confirmed: list[np.ndarray]) -> None:
         """The face ends: its held tail waits for the next face's line."""
@@ -231,14 +261,13 @@ class ContactMapper:
         if self._prev is not None:            # two corners in a row unresolved: let go
             out += self._prev[2]
             self._prev = None
-        pts = np.asarray(self._face_pts)[:, :2] if self._face_pts else np.zeros((0, 2))
-        line = _fit_line(pts) if len(pts) and np.ptp(pts @ self._lam_w) >= self.LINE_M \
-            else None
-        if line is not None and self._held:
-            self._prev = (line, self._lam_w, _straight_filter(self._held, self._face_pts, line))
+        fit = self._line.fit() if self._line.span >= self.LINE_M else None
+        if fit is not None and fit[1] <= 0.2 and self._held:
+            self._prev = (fit[0], self._lam_w, _straight_filter(self._held, self._line))
         else:
-            out += _straight_filter(self._held, self._face_pts)
-        self._held, self._face_pts = [], []
+            out += _straight_filter(self._held, self._line)
+        self._held, self._held_s, self._face_pts = [], [], []
+        self._line = _LineAcc()
 
     def _cut_corner(self, line: tuple[np.ndarray, np.ndarray], out: list[np.ndarray]) -> None:
         """Both lines known: cut the old tail and the new head at their intersection."""
@@ -251,9 +280,14 @@ class ContactMapper:
         s_e_old = float(e @ old_lam)
         out += [p for p in old_tail if float(p[:2] @ old_lam) <= s_e_old + self.EDGE_MARGIN_M]
         s_e_new = float(e @ self._lam_w)
-        self._held = [p for p in self._held if self._s(p) >= s_e_new - self.EDGE_MARGIN_M]
+        keep = [i for i, sp in enumerate(self._held_s) if sp >= s_e_new - self.EDGE_MARGIN_M]
+        self._held = [self._held[i] for i in keep]
+        self._held_s = [self._held_s[i] for i in keep]
         self._face_pts = [p for p in self._face_pts
                           if self._s(p) >= s_e_new - self.EDGE_MARGIN_M]
+        self._line = _LineAcc(self._lam_w)
+        for p in self._face_pts:
+            self._line.add(p)
 
     def flush(self) -> np.ndarray:
         """Release every held point (end of the mission)."""
@@ -264,8 +298,8 @@ class ContactMapper:
         for lst in self._pending.values():
             out += [p for _, p in lst]
         self._pending = {}
-        out += self._held
-        self._held = []
+        out += _straight_filter(self._held, self._line)
+        self._held, self._held_s = [], []
         return self._dedup(out)
 
     def _cell(self, p: np.ndarray) -> tuple[int, int]:

@@ -23,7 +23,8 @@ from snamd.vehicle import VehicleGeometry
 
 
 def test_thresholds_default_to_table_1_of_the_thesis():
-    th = config_from_dict({}).thresholds
+    """The thesis profile runs Table 1 exactly."""
+    th = config_from_dict({}, "thesis").thresholds
     assert th.yaw_rate_turn_rad_s == 0.4     # psi_dot_0
     assert th.turn_rate_rad_s == 0.26        # psi_dot_c
     assert th.f_contact_n == 1.5             # delta_0 / f_0
@@ -35,12 +36,25 @@ def test_thresholds_default_to_table_1_of_the_thesis():
     assert th.f_des_n < th.f_contact_n < th.f_map_n < th.f_turn_contact_n
 
 
+def test_snamd_maps_a_contact_held_at_f_des():
+    """snamd's one departure from Table 1: f_map = 1.0 N. Table 1's 1.51 N lies above the
+    1.25 N held in contact, so a steady contact at f_des would never start mapping (the
+    thesis only maps on force overshoots). 1.0 N is below f_des and above the release
+    threshold and the mapping-stop level, so a held contact maps and a bounce does not."""
+    th = config_from_dict({}, "snamd").thresholds
+    assert th.f_map_n == 1.0
+    assert config_from_dict({}).thresholds.f_map_n == 1.0        # the default profile
+    assert th.f_map_stop_n < th.f_release_n < th.f_map_n < th.f_des_n < th.f_contact_n
+
+
 def test_table_1_is_shared_by_both_profiles():
     a = config_from_dict({}, "snamd").thresholds
     b = config_from_dict({}, "thesis").thresholds
     for name in ("yaw_rate_turn_rad_s", "turn_rate_rad_s", "f_contact_n", "f_turn_contact_n",
-                 "d_step_m", "f_des_n", "f_map_n"):
+                 "d_step_m", "f_des_n"):
         assert getattr(a, name) == getattr(b, name), name
+    # delta_map is Table 1's in the thesis profile only (see the test above)
+    assert (a.f_map_n, b.f_map_n) == (1.0, 1.51)
 
 
 def test_vehicle_defaults_are_xplorer():
@@ -102,7 +116,14 @@ def test_both_profiles_load_and_differ_exactly_where_documented():
     assert t.mission.loop_closure_enabled is False
     assert t.control.advance == "frontier"
     assert t.control.turning_mode == "hold"
-    assert t.thresholds.f_release_n == t.thresholds.f_contact_n  # no hysteresis
+    # the lab's interaction controller (eq 3.9), no force feed-forward
+    assert (t.control.contact_adm_m, t.control.contact_adm_d, t.control.contact_adm_k) \
+        == (1.0, 24.5, 24.5)
+    assert t.control.force_feedforward is False
+    # the thesis never tests for a lost contact (Algorithm 3 leaves Traversal only on a
+    # yaw-rate spike), so f_release is not the thesis' to set: the profile leaves it alone
+    assert "f_release_n" not in PROFILES["thesis"]["thresholds"]
+    assert t.thresholds.f_release_n == s.thresholds.f_release_n
     # ours
     assert s.filters.wrench_filter == "none"
     assert s.wrench.source == "fused"
@@ -112,6 +133,13 @@ def test_both_profiles_load_and_differ_exactly_where_documented():
     assert s.control.advance == "carrot"
     assert s.control.turning_mode == "round"
     assert s.thresholds.f_release_n < s.thresholds.f_des_n < s.thresholds.f_contact_n
+    # a soft contact spring whose offset grows to what PX4's ~2 N/m position loop needs,
+    # with f_des applied directly as an acceleration feed-forward
+    assert (s.control.contact_adm_m, s.control.contact_adm_d, s.control.contact_adm_k,
+            s.control.contact_adm_max_m) == (0.5, 3.0, 2.0, 0.25)
+    assert s.control.force_feedforward is True
+    assert s.thresholds.turn_min_deg == 40.0
+    assert s.thresholds.turn_min_deg < s.thresholds.turn_max_deg
     # the thesis' documented differences are all there, and everything that differs is
     # stated in the thesis profile's overlay (no hidden coupling)
     fs, ft = _flat(config_to_dict(s)), _flat(config_to_dict(t))
@@ -119,8 +147,10 @@ def test_both_profiles_load_and_differ_exactly_where_documented():
     assert differ >= {
         "profile", "filters.wrench_filter", "wrench.source", "mapping.mapper",
         "mission.recover_enabled", "mission.loop_closure_enabled", "control.advance",
-        "control.turning_mode", "thresholds.f_release_n",
+        "control.turning_mode", "thresholds.f_map_n", "control.contact_adm_m",
+        "control.contact_adm_d", "control.contact_adm_k", "control.force_feedforward",
     }
+    assert "thresholds.f_release_n" not in differ
     overlay = set(_flat(PROFILES["thesis"]))
     assert differ - {"profile"} <= overlay
     assert all(ft[k] == v for k, v in _flat(PROFILES["thesis"]).items())
@@ -155,7 +185,8 @@ def test_yaml_file_overlays_its_profile(tmp_path: Path):
     assert isinstance(cfg, SnamConfig)
     assert cfg.profile == "thesis"
     assert cfg.thresholds.f_des_n == 1.0                    # from the file
-    assert cfg.thresholds.f_release_n == 1.5                # thesis, same section: kept
+    assert cfg.thresholds.f_map_n == 1.51                   # thesis, same section: kept
+    assert cfg.thresholds.f_release_n == 0.4                # not the thesis': the default
     assert cfg.thresholds.f_contact_n == 1.5                # default, same section: kept
     assert cfg.mapping.grid_m == 0.02
     assert cfg.mapping.mapper == "block"                    # thesis, same section: kept
@@ -167,6 +198,7 @@ def test_yaml_file_overlays_its_profile(tmp_path: Path):
     assert cfg2.profile == "snamd"
     assert cfg2.thresholds.f_des_n == 1.0
     assert cfg2.thresholds.f_release_n == 0.4
+    assert cfg2.thresholds.f_map_n == 1.0                   # snamd's, not the thesis'
     assert cfg2.mapping.mapper == "contact"
 
 
@@ -260,34 +292,68 @@ def test_neutral_angle_checked_against_the_configured_arm_range():
     assert msg.startswith("vehicle.arm_neutral_deg[2]:") and "[-10, 10]" in msg
 
 
-@pytest.mark.xfail(strict=True, reason="type and finiteness errors say 'expected a number' / "
-                   "'must be finite' but not the field's allowed range")
 @pytest.mark.parametrize("value", ["1.5", True, math.inf, math.nan])
 def test_type_and_finiteness_errors_also_name_the_allowed_range(value):
     with pytest.raises(ConfigError) as e:
         config_from_dict({"thresholds": {"f_contact_n": value}})
-    assert "[0.05, 50]" in _one_line(e)
+    msg = _one_line(e)
+    assert msg.startswith("thresholds.f_contact_n:") and "[0.05, 50]" in msg, msg
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError,
-                   reason="float() of a huge YAML integer raises OverflowError, not ConfigError")
-@pytest.mark.parametrize("data", [
-    {"thresholds": {"f_contact_n": 10**400}},
-    {"filters": {"moving_average_n": 10**400}},
-    {"vehicle": {"arm_neutral_deg": [10**400, 0, 0, 0]}},
+def test_type_error_in_a_list_names_the_allowed_range():
+    with pytest.raises(ConfigError) as e:
+        config_from_dict({"vehicle": {"arm_azimuth_deg": [45, "x", 225, 315]}})
+    msg = _one_line(e)
+    assert msg.startswith("vehicle.arm_azimuth_deg[1]:") and "[0, 360]" in msg, msg
+
+
+@pytest.mark.parametrize(("data", "key", "allowed"), [
+    ({"thresholds": {"f_contact_n": 10**400}}, "thresholds.f_contact_n", "[0.05, 50]"),
+    ({"thresholds": {"f_contact_n": -(10**400)}}, "thresholds.f_contact_n", "[0.05, 50]"),
+    ({"filters": {"moving_average_n": 10**400}}, "filters.moving_average_n", "[1, 1000]"),
+    ({"vehicle": {"arm_neutral_deg": [10**400, 0, 0, 0]}}, "vehicle.arm_neutral_deg[0]",
+     "[-30, 30]"),
 ])
-def test_huge_integer_is_a_config_error(data):
+def test_huge_integer_is_a_config_error(data, key, allowed):
     with pytest.raises(ConfigError) as e:
         config_from_dict(data)
-    assert "out of range" in _one_line(e)
+    msg = _one_line(e)
+    assert msg.startswith(key + ":") and "out of range" in msg and allowed in msg, msg
+    assert len(msg) < 200, msg                    # the 401-digit number is not spelled out
 
 
-@pytest.mark.xfail(strict=True, reason="unknown-key message uses str(key): a key containing "
-                   "a newline gives a multi-line error")
-def test_unknown_key_with_a_newline_is_still_one_line():
+def test_huge_integer_in_a_yaml_file(tmp_path: Path):
+    p = tmp_path / "huge.yaml"
+    p.write_text("thresholds:\n  f_des_n: 1" + "0" * 400 + "\n")
     with pytest.raises(ConfigError) as e:
-        config_from_dict({"bo\ngus": 1})
-    _one_line(e)
+        load_config(p)
+    msg = _one_line(e)
+    assert msg.startswith(str(p) + ": thresholds.f_des_n:") and "[0, 50]" in msg, msg
+
+
+@pytest.mark.parametrize("key", ["bo\ngus", "bo\rgus", "tab\there"])
+def test_unknown_key_with_a_control_character_is_still_one_line(key):
+    with pytest.raises(ConfigError) as e:
+        config_from_dict({"wrench": {key: 1}})
+    msg = _one_line(e)
+    assert msg.startswith(f"wrench.{key!r}: unknown key"), msg      # shown escaped
+    assert "allowed: source" in msg
+    with pytest.raises(ConfigError) as e:
+        config_from_dict({key: 1})
+    assert _one_line(e).startswith(f"{key!r}: unknown key")
+
+
+def test_thesis_profile_does_not_pin_f_release():
+    """The thesis profile used to pin f_release_n to 1.5, so overriding f_0 below 1.5 failed
+    the consistency check on a key the user never set. Now it leaves f_release alone."""
+    for f0 in (1.2, 2.0, 0.5):
+        th = config_from_dict({"thresholds": {"f_contact_n": f0}}, "thesis").thresholds
+        assert th.f_contact_n == f0
+        assert th.f_release_n == 0.4 <= f0
+    # the consistency check itself still applies to what the user does set
+    with pytest.raises(ConfigError) as e:
+        config_from_dict({"thresholds": {"f_contact_n": 1.2, "f_release_n": 1.3}}, "thesis")
+    assert _one_line(e).startswith("thresholds.f_release_n:")
 
 
 # --------------------------------------------------------------------------- file errors
@@ -372,13 +438,3 @@ def test_consistency_error_from_a_file(tmp_path: Path):
     msg = _one_line(e)
     assert str(p) in msg and "thresholds.f_release_n" in msg
     assert "thresholds.f_contact_n (1)" in msg
-
-
-@pytest.mark.xfail(strict=True, reason="the thesis profile pins f_release_n to the number 1.5 "
-                   "instead of tying it to f_contact_n: overriding f_0 adds hysteresis (f_0 "
-                   "above 1.5) or fails the consistency check on a key the user never set "
-                   "(f_0 below 1.5)")
-@pytest.mark.parametrize("f0", [1.2, 2.0])
-def test_thesis_profile_keeps_f_release_equal_to_an_overridden_f_contact(f0):
-    th = config_from_dict({"thresholds": {"f_contact_n": f0}}, "thesis").thresholds
-    assert th.f_release_n == th.f_contact_n == f0

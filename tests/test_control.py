@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from snamd.config import ControlConfig
+from snamd.config import ControlConfig, config_from_dict
 from snamd.control import (
     ContactAdmittance,
     SecondOrderAdmittance,
@@ -264,10 +264,33 @@ def test_contact_admittance_without_stiffness_is_bounded_by_clamp():
 
 
 def test_contact_admittance_from_config():
+    """snamd's defaults: M = 0.5, D = 3, K = 2, clamp 0.25 m. A 0.25 N force deficit
+    (f_des 1.25 N, 1.0 N measured) settles at (f_des - f) / K = 0.125 m, inside the clamp,
+    following the analytic step response (overdamped, zeta = 1.5, slow pole 0.76 1/s)."""
     adm = contact_admittance_from_config(ControlConfig())
-    assert adm.max_offset_m == 0.1
-    for _ in range(2000):
+    assert adm.max_offset_m == 0.25
+    for k in range(1, 2001):
         x = adm.step(1.25, 1.0, DT)
+        if k in (25, 50, 100, 250):
+            assert x == pytest.approx(0.25 * step_response(0.5, 3.0, 2.0, k * DT), rel=1e-9)
+    assert x == pytest.approx(0.25 / 2.0, abs=1e-9)
+    assert not adm.clamped
+    # a larger deficit runs into the clamp instead of its 0.5 m rest point
+    adm.reset()
+    for _ in range(2000):
+        x = adm.step(1.25, 0.25, DT)
+    assert x == 0.25 and adm.clamped
+
+
+def test_thesis_contact_admittance_from_config():
+    """The thesis profile's lab gains M = 1, D = K = 24.5: the same deficit settles at
+    0.25 / 24.5 = 10 mm."""
+    cfg = config_from_dict({}, "thesis").control
+    adm = contact_admittance_from_config(cfg)
+    for k in range(1, 2001):
+        x = adm.step(1.25, 1.0, DT)
+        if k in (25, 50, 100):
+            assert x == pytest.approx(0.25 * step_response(1.0, 24.5, 24.5, k * DT), rel=1e-9)
     assert x == pytest.approx(0.25 / 24.5, abs=1e-9)
 
 

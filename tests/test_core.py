@@ -19,6 +19,7 @@ import pytest
 from snamd.config import SnamConfig, config_from_dict
 from snamd.core import Core, is_finite_setpoint
 from snamd.frames import angle_diff, quat_from_thrust_axis_and_yaw, rot_body_to_world
+from snamd.mapping import ContactMapper
 from snamd.types import ArmAngles, EndReason, Odometry, State, StepOutput
 from snamd.vehicle import VehicleGeometry, unit
 
@@ -265,6 +266,12 @@ def test_scripted_flight_explore_contact_traverse_and_map(mu):
         assert abs(angle_diff(o.setpoint.yaw_rad, script.yaw)) < 1e-9
         assert o.setpoint.pos_enu_m[2] == script.pos0[2]
         assert len(o.new_map_points) == 0 and o.contact_normal_body is None
+        # the carrot's speed as PX4's velocity feed-forward; no force, no yaw rate
+        np.testing.assert_allclose(o.setpoint.vel_ff_enu_m_s,
+                                   [*(cfg.control.explore_speed_m_s * (rot @ [1.0, 0.0])), 0.0],
+                                   atol=1e-12)
+        assert o.setpoint.acc_ff_enu_m_s2 == (0.0, 0.0, 0.0)
+        assert o.setpoint.yaw_rate_ff_rad_s == 0.0
     # contact: first bent sample at t_contact, Tactile Traversal within 0.1 s
     t_bent = first_bent_sample(script, cfg)
     t_f0 = first_true_force_above(script, cfg.thresholds.f_contact_n)
@@ -280,19 +287,52 @@ def test_scripted_flight_explore_contact_traverse_and_map(mu):
     events = [e for _, _, o in rows for e in o.events]
     assert "contact normal +X, move direction +Y" in events
     assert "mapping on" in events and "mapping off" not in events
+    # force feed-forward once pressing (the 2 N push is far above f_release, so at full
+    # share): f_des / m into the wall, and the expected sliding friction mu_cfg f_n / m
+    # cancelled along lambda; the carrot's speed along lambda as velocity feed-forward
+    n_w3, t_w3 = [*(rot @ [1.0, 0.0]), 0.0], [*(rot @ [0.0, 1.0]), 0.0]
+    m = cfg.vehicle.mass_kg
+    for _, _, o in trav[5:]:
+        f_n = -o.wrench.f_filtered_body_n[0]
+        acc = np.asarray(o.setpoint.acc_ff_enu_m_s2)
+        assert acc @ n_w3 == pytest.approx(cfg.thresholds.f_des_n / m, abs=1e-9)
+        assert acc @ t_w3 == pytest.approx(cfg.wrench.contact_friction * f_n / m, abs=1e-9)
+        assert acc[2] == 0.0
+        np.testing.assert_allclose(o.setpoint.vel_ff_enu_m_s,
+                                   np.multiply(cfg.control.traverse_speed_m_s, t_w3),
+                                   atol=1e-12)
+        assert o.setpoint.yaw_rate_ff_rad_s == 0.0
     pts = np.vstack([o.new_map_points for _, _, o in trav])
     assert len(pts) > 10
     assert core.points_total == len(pts)
-    assert np.all(pts[:, 2] == script.pos0[2])
+    # the ContactMapper holds the last TAIL_M of the face (and points not yet confirmed)
+    # back until the next face cuts the corner; the end of the mission releases them
+    held = core.flush_map()
+    assert len(held) > 0 and len(core.flush_map()) == 0          # once
+    assert core.points_total == len(pts) + len(held)
+    t_w = rot @ [0.0, 1.0]
+    along_released = (pts[:, :2] - np.asarray(script.pos0[:2])) @ t_w
+    along_held = (held[:, :2] - np.asarray(script.pos0[:2])) @ t_w
+    # the held points are the face's leading end: the front-left guard's last TAIL_M +
+    # CONFIRM_M, and the front-right guard's last, unconfirmed, CONFIRM_M
+    y_end = script.kinematics(rows[-1][0])[0][1]
+    c_y = script.geom.guard_centres_body_m()[0, 1]
+    tail, confirm = ContactMapper.TAIL_M, ContactMapper.CONFIRM_M
+    assert along_held.max() > along_released.max()
+    left = along_held > y_end - c_y + 0.02             # the front-left guard's track
+    assert y_end + c_y - tail - confirm - 0.02 < along_held[left].min()
+    assert along_held[left].max() < y_end + c_y + 0.02
+    assert y_end - c_y - confirm - 0.02 < along_held[~left].min()
+    assert along_held[left].min() - along_held[~left].max() > 0.05   # nothing in between
+    pts = np.vstack([pts, held])
+    # z is the vehicle's (a per-cell mean of equal heights: equal to rounding)
+    np.testing.assert_allclose(pts[:, 2], script.pos0[2], rtol=0.0, atol=1e-12)
     # every point lies on the wall line (the bent rims touch it), within 2 mm
     n_w = rot @ [1.0, 0.0]
     dist = (pts[:, :2] - np.asarray(script.pos0[:2])) @ n_w
     np.testing.assert_allclose(dist, script.wall_x_body(), atol=0.002)
     # and along it, within the span the two touching rims swept
-    t_w = rot @ [0.0, 1.0]
     along = (pts[:, :2] - np.asarray(script.pos0[:2])) @ t_w
-    y_end = script.kinematics(rows[-1][0])[0][1]
-    c_y = script.geom.guard_centres_body_m()[0, 1]
     assert along.min() > -c_y - 0.02 and along.max() < y_end + c_y + 0.02
     # the setpoint moves along lambda and backs off the too-hard push (2 N > f_des)
     t_end, od_end, o_end = rows[-1]
@@ -444,7 +484,13 @@ def test_stop_ends_the_mission_and_holds_where_the_vehicle_was():
     before = [r for r in rows if r[0] < 3.0 - 1e-9][-1]
     done = [o for t, _, o in rows if t >= 3.0 - 1e-9]
     assert all(o.state == State.DONE and o.end_reason == EndReason.STOPPED for o in done)
-    assert all(len(o.new_map_points) == 0 for o in done)
+    # reaching DONE releases, once, the points the ContactMapper still held: the face's
+    # tail, on the wall line like the rest
+    assert len(done[0].new_map_points) > 0
+    assert all(len(o.new_map_points) == 0 for o in done[1:])
+    rot = rot_body_to_world(script.yaw)
+    dist = (done[0].new_map_points[:, :2] - np.asarray(script.pos0[:2])) @ (rot @ [1.0, 0.0])
+    np.testing.assert_allclose(dist, script.wall_x_body(), atol=0.002)
     sp = done[0].setpoint.pos_enu_m
     np.testing.assert_allclose(sp[:2], before[1].pos_enu_m[:2], atol=1e-12)
     assert len({o.setpoint for o in done}) == 1
@@ -520,19 +566,24 @@ def test_thesis_concave_corner_first_switch_and_corner_block():
     assert before and all(len(o.new_map_points) == 10000 for o in before)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "thesis-mode Tactile Traversal takes a new C_n from any force on the lambda axis, "
-    "including the old wall now BEHIND the new lambda (fsm._traverse: 'thesis_turning or "
-    "new_cn == self.lam'): after +X -> +Y (lambda -X) the front wall's force, still in the "
-    "50-sample moving average for ~0.25 s after leaving it, flips C_n back to +X, then to "
-    "+Y again, every tick, each flip adding a 30,000-point corner block and reversing lambda "
-    "(here 15 flips in 0.28 s: 450,000 points)"))
 def test_thesis_concave_corner_switches_once():
+    """After +X -> +Y (lambda -X) the front wall, now behind, stays in the 50-sample moving
+    average for ~0.25 s. Algorithm 3's CollisionNormal would read it as a new C_n and flip
+    back and forth every tick (15 flips and 450,000 corner-block points in 0.28 s); the
+    force from behind is ignored, so the corner is one switch and one corner block."""
     script, rows = _thesis_corner(leave_front=True)
     switches = [e for _, _, o in rows for e in o.events if "concave corner" in e]
     corner_blocks = [o for _, _, o in rows if len(o.new_map_points) == 30000]
     assert switches == ["contact normal +X -> +Y (concave corner)"], switches
     assert len(corner_blocks) == 1, len(corner_blocks)
+    t_switch = first_time(rows, lambda o: o.contact_normal_body == (0.0, 1.0))
+    after = [o for t, _, o in rows if t >= t_switch]
+    assert all(o.contact_normal_body == (0.0, 1.0) and o.move_dir_body == (-1.0, 0.0)
+               for o in after)
+    # the old wall's force really was still in the filter after the switch: the test
+    # exercises the case
+    f0 = config_from_dict({}, "thesis").thresholds.f_contact_n
+    assert any(o.wrench.f_filtered_body_n[0] < -f0 for o in after[1:10])
 
 
 def test_thesis_profile_maps_with_blocks():

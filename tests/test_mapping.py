@@ -48,11 +48,12 @@ def _world(pos, yaw, pts_b):
     return np.asarray(pos)[:2] + np.asarray(pts_b) @ rot_body_to_world(yaw).T
 
 
-def _update(m, pos, yaw, f_body, guard_f=None, bends=None, cn=None, corner=False, pcn=None):
+def _update(m, pos, yaw, f_body, guard_f=None, bends=None, cn=None, corner=False, pcn=None,
+            guard_normal=None):
     return m.update(pos_enu_m=np.asarray(pos, float), yaw_rad=yaw,
                     f_body_n=np.asarray(f_body, float), guard_f_body_n=guard_f,
                     bend_rad=bends, contact_normal_body=cn, corner=corner,
-                    prev_contact_normal_body=pcn)
+                    prev_contact_normal_body=pcn, guard_normal_body=guard_normal)
 
 
 # --------------------------------------------------------------------------- ContactMapper
@@ -93,20 +94,96 @@ def _sliding_contact_forces(d_wall: float, slide_sign: float):
     return af, touch_b, cfg.contact_friction
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ContactMapper puts the point at c - r f/|f|, i.e. where the guard force's line meets "
-    "the rim; with the friction now in arm_spring_forces (f = N (d - mu s)) that line is "
-    "tilted by atan(mu) = 11 deg and the point lands r sin(11 deg) = 17 mm along the wall "
-    "(and 1.7 mm inside it) from the real touching point c - r d"))
 @pytest.mark.parametrize("slide_sign", [1.0, -1.0])
 def test_sliding_contact_points_are_still_the_touching_points(slide_sign):
+    """With friction the guard force N (d - mu s) is tilted by atan(mu) = 11 deg; its line
+    meets the rim r sin(11 deg) = 17 mm along the wall from the touching point. The mapper
+    puts the point along the contact normal d the arm model reports instead."""
     af, touch_b, mu = _sliding_contact_forces(0.205, slide_sign)
     assert mu > 0 and abs(af.f_body_n[1]) > 0.1          # friction is in the guard forces
+    for i in (0, 3):                                      # ... but not in the normals
+        np.testing.assert_allclose(af.guard_normal_body[i], [-1.0, 0.0], atol=1e-12)
     m = ContactMapper(GEOM, MappingConfig())
-    pts = _update(m, [0.0, 0.0, 1.0], 0.0, af.f_body_n, af.guard_f_body_n, af.bend_rad)
+    pts = _update(m, [0.0, 0.0, 1.0], 0.0, af.f_body_n, af.guard_f_body_n, af.bend_rad,
+                  guard_normal=af.guard_normal_body)
     assert len(pts) == 2
     for p in pts:
         assert np.min(np.linalg.norm(touch_b - p[:2], axis=1)) < 0.002, (p, touch_b)
+    # the force's own direction would have put them off by the tilt
+    m = ContactMapper(GEOM, MappingConfig())
+    tilted = _update(m, [0.0, 0.0, 1.0], 0.0, af.f_body_n, af.guard_f_body_n, af.bend_rad)
+    off = [np.min(np.linalg.norm(touch_b - p[:2], axis=1)) for p in tilted]
+    expect = GEOM.guard_radius_m * math.sin(math.atan(mu))
+    np.testing.assert_allclose(off, expect, rtol=0.1)
+
+
+# --------------------------------------------------------------------------- ContactMapper:
+# holding points back at the ends of faces. The front-left guard alone touches; its rim
+# point is placed exactly on a scripted track (the vehicle's pose is solved for it).
+
+RIM_FL_B = GEOM.guard_centres_body_m()[0] + [GEOM.guard_radius_m, 0.0]
+
+
+def _feed_fl(m, point_w, yaw, face_id, touching=True):
+    pos = np.array([*(np.asarray(point_w, float) - rot_body_to_world(yaw) @ RIM_FL_B), 0.7])
+    gf, gn = np.zeros((4, 2)), np.zeros((4, 2))
+    if touching:
+        gf[0], gn[0] = (-1.2, 0.0), (-1.0, 0.0)
+    return m.update(pos_enu_m=pos, yaw_rad=yaw, f_body_n=gf.sum(axis=0), guard_f_body_n=gf,
+                    bend_rad=None, contact_normal_body=AXES["+X"], corner=False,
+                    prev_contact_normal_body=None, move_dir_body=AXES["+Y"], face_id=face_id,
+                    guard_normal_body=gn)
+
+
+def test_contact_mapper_holds_unconfirmed_points_and_the_face_tail():
+    """A guard's point is released only once the guard has touched CONFIRM_M further on,
+    and the last TAIL_M of the face stays held (for a corner cut); flush releases all."""
+    m = ContactMapper(GEOM, MappingConfig())
+    x_wall = 1.0
+    behind = ContactMapper.CONFIRM_M + ContactMapper.TAIL_M
+    released = []
+    for y in np.arange(0.0, 0.3001, 0.002):
+        new = _feed_fl(m, (x_wall, y), 0.0, 1)
+        released.append(new)
+        if len(new):
+            assert new[:, 1].max() <= y - behind + 0.01      # the map stays behind the guard
+    released = np.vstack(released)
+    assert released[:, 1].max() == pytest.approx(0.3 - behind, abs=0.01)
+    rest = m.flush()
+    assert len(m.flush()) == 0                               # once
+    pts = np.vstack([released, rest])
+    np.testing.assert_allclose(pts[:, 0], x_wall, atol=1e-9)   # all on the wall
+    assert rest[:, 1].min() > released[:, 1].max()
+    assert pts[:, 1].max() == pytest.approx(0.3, abs=0.01)   # up to where the guard was
+    assert len(pts) == 31                                    # one per 1 cm cell, 0 .. 0.30
+
+
+def test_contact_mapper_drops_the_roll_off_and_cuts_an_outer_corner():
+    """A box corner at (1.0, 0.5): face 1 is x = 1.0 below y = 0.5 (C_n towards +x), face 2
+    is y = 0.5 beyond x = 1.0 (after a 90 deg clockwise pivot). The guard's point rolls
+    6 cm past the edge on face 1 and arrives 3 cm early on face 2; the map must not."""
+    m = ContactMapper(GEOM, MappingConfig())
+    x1, ye = 1.0, 0.5
+    out1 = [_feed_fl(m, (x1, y), 0.0, 1) for y in np.arange(0.0, ye + 0.06, 0.002)]
+    out2 = []
+    for x in np.arange(x1 - 0.03, x1 + 0.3, 0.002):
+        out2.append(_feed_fl(m, (x, ye), -math.pi / 2, 2))
+        if x < x1 + ContactMapper.LINE_M - 0.03:            # face 2's line not known yet:
+            assert not any(len(p) and np.any(np.abs(p[:, 0] - x1) < 1e-6) and
+                           p[:, 1].max() > ye - ContactMapper.TAIL_M for p in out2)
+    pts = np.vstack(out1 + out2 + [m.flush()])
+    # the roll-off is gone: nothing beyond either face, i.e. outside the box's corner
+    assert np.all(pts[:, 0] >= x1 - 1e-9) and np.all(pts[:, 1] <= ye + 1e-9)
+    # every point on a face (the 1 cm cell holding the corner averages samples of both
+    # faces: that one may sit up to half a cell inside the corner)
+    d_face = np.minimum(np.abs(pts[:, 0] - x1), np.abs(pts[:, 1] - ye))
+    assert np.sum(d_face > 1e-6) <= 1 and np.all(d_face <= 0.005)
+    # and the map reaches the corner, where the faces' lines meet, from both sides
+    assert np.min(np.linalg.norm(pts[:, :2] - [x1, ye], axis=1)) < 0.01
+    face1 = pts[np.abs(pts[:, 0] - x1) < 1e-6]
+    face2 = pts[np.abs(pts[:, 1] - ye) < 1e-6]
+    assert face1[:, 1].max() > ye - 0.02 and face2[:, 0].min() < x1 + 0.02
+    assert face1[:, 1].min() < 0.01 and face2[:, 0].max() == pytest.approx(x1 + 0.3, abs=0.01)
 
 
 def test_rest_geometry_would_miss_the_wall():

@@ -1,0 +1,1030 @@
+"""SnamFsm on hand-built input sequences (no physics).
+
+Signs (snamd/fsm.py): ``f`` is the force the obstacle exerts on the vehicle, body frame
+(x forward, y left), so a wall in front reads f_x < 0; C_n is the body side the obstacle is
+on; lambda is C_n rotated +90 deg (the wall on the right). Each test feeds positions, yaws,
+yaw rates, forces and guard contacts tick by tick and checks the setpoints as physical
+quantities: where they are relative to the vehicle and the wall, and which way the yaw goes.
+Where a vehicle is needed it is a perfect tracker: the next position and yaw are the last
+setpoint's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from snamd.config import config_from_dict
+from snamd.frames import angle_diff, rot_body_to_world, wrap_2pi
+from snamd.fsm import AXES, MOVE_DIRECTION, FsmInput, FsmOutput, SnamFsm, contact_normal_from_force
+from snamd.types import EndReason, State
+from snamd.vehicle import VehicleGeometry
+
+DT = 0.02
+FRONT = (True, False, False, True)        # both front guards touch (a wall on +X)
+NONE = (False, False, False, False)
+FL, RL, RR, FR = 0, 1, 2, 3                # guards, counter-clockwise from the front left
+
+
+def rot90(v: np.ndarray) -> np.ndarray:
+    return np.array([-v[1], v[0]])
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> float:
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
+class Drive:
+    """Feeds one SnamFsm tick by tick at 50 Hz; remembers the vehicle's pose."""
+
+    def __init__(self, profile: str = "snamd", pos=(1.0, 2.0), yaw: float = 0.0,
+                 t0: float = 0.0, **sections):
+        self.cfg = config_from_dict(sections, profile)
+        self.fsm = SnamFsm(self.cfg)
+        self.th = self.cfg.thresholds
+        self.geom = VehicleGeometry(self.cfg.vehicle)
+        self.t0 = t0
+        self.k = 0
+        self.pos = np.asarray(pos, float)
+        self.yaw = float(yaw)
+        self.out: FsmOutput | None = None
+
+    @property
+    def t(self) -> float:
+        return self.t0 + self.k * DT
+
+    @property
+    def rot(self) -> np.ndarray:
+        return rot_body_to_world(self.yaw)
+
+    def step(self, f=(0.0, 0.0), yaw_rate: float = 0.0, gc=None, pos=None,
+             yaw: float | None = None, bend=None) -> FsmOutput:
+        if pos is not None:
+            self.pos = np.asarray(pos, float)
+        if yaw is not None:
+            self.yaw = float(yaw)
+        self.out = self.fsm.step(FsmInput(
+            self.t, DT, self.pos.copy(), self.yaw, yaw_rate, np.asarray(f, float),
+            None if gc is None else np.asarray(gc, bool), bend))
+        self.k += 1
+        return self.out
+
+    def track(self) -> None:
+        """A perfect vehicle: it is where it was told to be, at the yaw it was told."""
+        self.pos = self.out.setpoint_xy_m.copy()
+        self.yaw = float(self.out.yaw_sp_rad)
+
+    def move(self, body_vec) -> np.ndarray:
+        """The position moved by ``body_vec`` (body frame of the current yaw)."""
+        return self.pos + self.rot @ np.asarray(body_vec, float)
+
+    def sp_body(self, out: FsmOutput | None = None) -> np.ndarray:
+        """Setpoint minus position, in the body frame."""
+        out = out or self.out
+        return self.rot.T @ (out.setpoint_xy_m - self.pos)
+
+    def to_traversal(self, f=(-2.0, 0.0), gc=None, explore_ticks: int = 3) -> FsmOutput:
+        for _ in range(explore_ticks):
+            assert self.step().state == State.EXPLORATION
+        out = self.step(f=f, gc=gc)
+        assert out.state == State.TACTILE_TRAVERSAL
+        return out
+
+
+def critically_damped_step(wn: float, t: float) -> float:
+    """Unit step response of eq 3.7 with zeta = 1 (exact at the samples: ZOH input)."""
+    return 1.0 - math.exp(-wn * t) * (1.0 + wn * t)
+
+
+# --------------------------------------------------------------------------- C_n, lambda
+
+
+@pytest.mark.parametrize(("side", "force", "lam"), [
+    ("+X", (-2.0, 0.0), "+Y"),        # wall in front pushes back: f_x < 0
+    ("-X", (2.0, 0.0), "-Y"),         # wall behind pushes forward
+    ("+Y", (0.0, -2.0), "-X"),        # wall on the left pushes right
+    ("-Y", (0.0, 2.0), "+X"),         # wall on the right pushes left
+])
+def test_contact_normal_and_move_direction_table(side, force, lam):
+    f = np.array(force)
+    assert contact_normal_from_force(f, 1.5) == side
+    assert contact_normal_from_force(f, 1.5, side[1]) == side          # CollisionNormal
+    assert contact_normal_from_force(f, 1.5, "Y" if side[1] == "X" else "X") is None
+    # C_n is the side the obstacle is on: the obstacle's force points away from it
+    assert AXES[side] @ f == pytest.approx(-2.0)
+    # Algorithm 3's table, lambda = C_n rotated +90 deg ...
+    assert MOVE_DIRECTION[side] == lam
+    np.testing.assert_array_equal(rot90(AXES[side]), AXES[lam])
+    # ... so the wall is on the right of the direction of travel (C_n clockwise of lambda)
+    assert cross(AXES[lam], AXES[side]) == -1.0
+
+
+def test_contact_normal_thresholds_and_axis_selection():
+    assert contact_normal_from_force(np.array([-1.5, 0.0]), 1.5) is None     # strictly above
+    assert contact_normal_from_force(np.array([-1.5 - 1e-9, 0.0]), 1.5) == "+X"
+    # the dominant component decides without an axis ...
+    assert contact_normal_from_force(np.array([-1.6, -1.7]), 1.5) == "+Y"
+    assert contact_normal_from_force(np.array([1.7, -1.6]), 1.5) == "-X"
+    # ... with one, only that component counts, however large the other
+    assert contact_normal_from_force(np.array([-3.0, -1.6]), 1.5, "Y") == "+Y"
+    assert contact_normal_from_force(np.array([-3.0, 1.4]), 1.5, "Y") is None
+    assert set(MOVE_DIRECTION) == set(MOVE_DIRECTION.values()) == set(AXES)
+
+
+# --------------------------------------------------------------------------- Algorithm 1
+
+
+def test_thesis_exploration_setpoint_is_d_step_ahead_on_the_line():
+    """X_sp = x + d_step along the body x of the start; Y_sp(k) = Y_sp(k-1): the lateral
+    offset of the line is held, so a vehicle pushed sideways is led back onto it."""
+    yaw = 0.5
+    d = Drive("thesis", pos=(1.0, 2.0), yaw=yaw)
+    out = d.step()
+    assert out.state == State.EXPLORATION and d.fsm.end_reason is None
+    assert out.events[0] == "state IDLE -> EXPLORATION (mission start)"
+    line_o, line_d = np.array([1.0, 2.0]), d.rot @ [1.0, 0.0]
+    np.testing.assert_allclose(d.sp_body(), [0.25, 0.0], atol=1e-12)
+    for k, lateral in enumerate((0.0, 0.05, -0.12, 0.2)):
+        out = d.step(pos=line_o + 0.03 * (k + 1) * line_d + lateral * rot90(line_d))
+        assert out.state == State.EXPLORATION
+        rel = out.setpoint_xy_m - line_o
+        assert cross(line_d, rel) == pytest.approx(0.0, abs=1e-12)         # on the line
+        assert (out.setpoint_xy_m - d.pos) @ line_d == pytest.approx(d.th.d_step_m)
+        np.testing.assert_allclose(d.sp_body(), [0.25, -lateral], atol=1e-12)
+        assert out.yaw_sp_rad == pytest.approx(yaw, abs=1e-12)             # nothing turns it
+        assert not out.vel_ff_xy_m_s.any() and not out.acc_ff_xy_m_s2.any()
+        assert out.contact_normal is None and out.move_dir is None
+    # pushed further off the line than d_step: eq 3.11 clips the way back to d_step
+    out = d.step(pos=d.pos + 0.4 * rot90(line_d))
+    np.testing.assert_allclose(d.sp_body(), [0.25, -0.25], atol=1e-12)
+
+
+def test_snamd_exploration_carrot_moves_at_the_explore_speed():
+    yaw = 2.0
+    d = Drive("snamd", pos=(-1.0, 0.5), yaw=yaw)
+    v = d.cfg.control.explore_speed_m_s
+    line_d = d.rot @ [1.0, 0.0]
+    for n in range(1, 80):                       # a vehicle that does not move yet
+        out = d.step()
+        assert d.sp_body() == pytest.approx([min(n * v * DT, d.th.d_step_m), 0.0], abs=1e-12)
+        np.testing.assert_allclose(out.vel_ff_xy_m_s, v * line_d, atol=1e-15)
+        assert out.yaw_sp_rad == pytest.approx(yaw, abs=1e-12)
+    # a vehicle overtaking its carrot: the carrot is never behind it
+    out = d.step(pos=d.pos + 1.0 * line_d)
+    assert d.sp_body() == pytest.approx([0.0, 0.0], abs=1e-12)
+    out = d.step()
+    assert d.sp_body() == pytest.approx([v * DT, 0.0], abs=1e-12)
+    assert out.state == State.EXPLORATION
+
+
+def test_thesis_exploration_tests_the_yaw_rate_before_the_force():
+    for sign in (1.0, -1.0):
+        d = Drive("thesis")
+        d.step()
+        out = d.step(f=(-3.0, 0.0), yaw_rate=0.5 * sign)     # both triggers at once
+        assert out.state == State.TACTILE_TURNING and out.contact_normal is None
+        out = d.step()                                        # the turn follows the spike
+        assert angle_diff(out.yaw_sp_rad, 0.0) == pytest.approx(
+            sign * d.th.turn_rate_rad_s * DT, abs=1e-12)
+    d = Drive("thesis")
+    d.step()
+    assert d.step(yaw_rate=-0.39).state == State.EXPLORATION           # below psi_dot_0
+    assert d.step(yaw_rate=0.4).state == State.EXPLORATION             # strictly above
+    # snamd has no yaw-rate test in Exploration: the force decides
+    d = Drive("snamd")
+    d.step()
+    out = d.step(f=(-3.0, 0.0), yaw_rate=0.5)
+    assert out.state == State.TACTILE_TRAVERSAL and out.contact_normal == "+X"
+
+
+@pytest.mark.parametrize("profile", ["thesis", "snamd"])
+@pytest.mark.parametrize(("force", "side"), [((-1.6, 0.3), "+X"), ((1.6, -0.3), "-X"),
+                                             ((0.3, -1.6), "+Y"), ((-0.3, 1.6), "-Y")])
+def test_exploration_force_above_f0_on_either_axis_starts_traversal(profile, force, side):
+    yaw = 0.7
+    d = Drive(profile, pos=(3.0, -1.0), yaw=yaw)
+    for _ in range(3):
+        d.step(f=(-1.45, 1.45))             # 2.05 N in all, but neither axis above f_0
+        assert d.out.state == State.EXPLORATION
+    out = d.step(f=force)
+    assert out.state == State.TACTILE_TRAVERSAL
+    assert out.contact_normal == side and out.move_dir == MOVE_DIRECTION[side]
+    assert f"first contact at ({d.pos[0]:.3f}, {d.pos[1]:.3f})" in out.events
+    assert f"contact normal {side}, move direction {MOVE_DIRECTION[side]}" in out.events
+    np.testing.assert_array_equal(d.fsm.first_contact_xy, d.pos)
+    # the obstacle is where C_n says: the world direction of C_n opposes the force
+    assert (d.rot @ AXES[side]) @ (d.rot @ np.asarray(force)) < -1.5
+    assert out.face_id == 1
+
+
+# --------------------------------------------------------------------------- Algorithm 2
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_thesis_turning_holds_position_and_ramps_the_yaw(sign):
+    yaw0 = 1.0
+    d = Drive("thesis", pos=(0.5, -0.3), yaw=yaw0)
+    for _ in range(3):
+        d.step()
+    sp_before = d.out.setpoint_xy_m.copy()
+    out = d.step(yaw_rate=0.45 * sign)                          # the spike at an edge
+    assert out.state == State.TACTILE_TURNING
+    assert "yaw rate above psi_dot_0" in out.events[-1]
+    np.testing.assert_array_equal(out.setpoint_xy_m, sp_before)    # x_sp(k) = x_sp(k-1)
+    step = d.th.turn_rate_rad_s * DT
+    for n in range(1, 101):
+        # the yaw rate the turn itself produces (psi_dot_c = 0.26 < psi_dot_0): the
+        # pseudo-code's per-tick test would reverse the turn here; it keeps its direction
+        out = d.step(yaw_rate=d.th.turn_rate_rad_s * sign, yaw=d.out.yaw_sp_rad)
+        assert out.state == State.TACTILE_TURNING
+        np.testing.assert_array_equal(out.setpoint_xy_m, sp_before)
+        assert angle_diff(out.yaw_sp_rad, yaw0) == pytest.approx(sign * n * step, abs=1e-9)
+        assert not out.vel_ff_xy_m_s.any() and out.yaw_rate_ff_rad_s == 0.0
+    # f_0 < |f| < f_psi0: not yet
+    assert d.step(f=(0.0, 1.55), yaw=d.out.yaw_sp_rad).state == State.TACTILE_TURNING
+    yaw_last = d.out.yaw_sp_rad
+    # above f_psi0: Traversal, C_n from the force (pushed to +y: the obstacle is on -Y)
+    out = d.step(f=(0.0, 1.65), yaw=yaw_last)
+    assert out.state == State.TACTILE_TRAVERSAL
+    assert out.contact_normal == "-Y" and out.move_dir == "+X"
+    assert "force above f_psi0" in out.events[-1]
+    # the ramp stops there: the yaw admittance takes over from the commanded yaw and
+    # settles on the vehicle's yaw
+    for _ in range(50):
+        out = d.step(f=(0.0, 1.65), yaw=yaw_last)
+    assert angle_diff(out.yaw_sp_rad, yaw_last) == pytest.approx(0.0, abs=1e-3)
+
+
+def test_thesis_turning_from_traversal_holds_the_traversal_setpoint():
+    d = Drive("thesis", yaw=0.2)
+    d.to_traversal()
+    for _ in range(5):
+        d.step(f=(-1.6, 0.0))
+    sp = d.out.setpoint_xy_m.copy()
+    out = d.step(f=(-0.2, 0.0), yaw_rate=-0.45)       # pivoting about an edge, clockwise
+    assert out.state == State.TACTILE_TURNING and d.fsm.turn_sign == -1.0
+    for _ in range(20):
+        out = d.step(yaw_rate=-0.3)
+        np.testing.assert_array_equal(out.setpoint_xy_m, sp)
+    assert angle_diff(out.yaw_sp_rad, 0.2) < -0.1
+
+
+@pytest.mark.parametrize("from_traversal", [False, True])
+def test_thesis_turning_gives_up_after_180_deg(from_traversal):
+    yaw0 = 0.3
+    d = Drive("thesis", yaw=yaw0)
+    if from_traversal:
+        d.to_traversal(f=(0.0, -2.0))                  # C_n = +Y
+    else:
+        d.step()
+    d.step(yaw_rate=0.5)
+    assert d.out.state == State.TACTILE_TURNING
+    step = d.th.turn_rate_rad_s * DT
+    n = 0
+    while d.out.state == State.TACTILE_TURNING:
+        d.step()
+        n += 1
+        assert n < 700
+    out = d.out
+    assert out.state == State.TACTILE_TRAVERSAL and "turn limit" in out.events[-1]
+    turned = n * step
+    assert math.pi <= turned < math.pi + step          # about 180 deg (the text)
+    assert angle_diff(out.yaw_sp_rad, wrap_2pi(yaw0 + n * step)) == pytest.approx(0.0,
+                                                                                abs=1e-9)
+    assert out.contact_normal == ("+Y" if from_traversal else "+X")
+
+
+# --------------------------------------------------------------------------- Algorithm 3
+
+
+@pytest.mark.parametrize("profile", ["thesis", "snamd"])
+def test_concave_corner_ahead_switches_c_n_and_lambda(profile):
+    yaw = 0.9
+    d = Drive(profile, yaw=yaw)
+    d.to_traversal()
+    for _ in range(10):
+        out = d.step(f=(-1.6, 0.0))
+        assert out.contact_normal == "+X" and out.move_dir == "+Y" and not out.corner
+    face = out.face_id
+    # the left wall arrives, ahead along lambda = +Y: it pushes the vehicle to -y
+    out = d.step(f=(-1.2, -1.8))
+    assert out.contact_normal == "+Y" and out.move_dir == "-X"
+    assert out.corner and out.prev_contact_normal == "+X" and out.face_id == face + 1
+    assert "contact normal +X -> +Y (concave corner)" in out.events
+    for _ in range(5):
+        out = d.step(f=(-1.2, -1.8))
+        assert out.contact_normal == "+Y" and not out.corner and out.face_id == face + 1
+    # it now moves along -X (away from the old wall) with the new wall on its right
+    assert d.sp_body()[0] < 0.0
+    lam_w, cn_w = d.rot @ AXES["-X"], d.rot @ AXES["+Y"]
+    assert cross(lam_w, cn_w) == pytest.approx(-1.0)
+
+
+@pytest.mark.parametrize("profile", ["thesis", "snamd"])
+def test_force_from_behind_does_not_switch_c_n(profile):
+    """Along lambda's axis, but from behind (the old wall of a corner just turned, still in
+    the thesis' moving average): ignored in both profiles."""
+    d = Drive(profile, yaw=-0.4)
+    d.to_traversal()
+    d.step(f=(-1.6, 0.0))
+    face = d.out.face_id
+    for _ in range(20):
+        out = d.step(f=(-1.6, 2.5))            # pushed to +y: something on -Y, behind
+        assert out.state == State.TACTILE_TRAVERSAL
+        assert out.contact_normal == "+X" and out.move_dir == "+Y"
+        assert not out.corner and out.face_id == face
+        assert d.sp_body()[1] > 0.0            # still moving along +Y
+    assert not any("concave" in e for e in out.events)
+
+
+@pytest.mark.parametrize("profile", ["thesis", "snamd"])
+def test_interaction_setpoint_holds_f_des(profile):
+    """Eq 3.9 along C_n: too little force moves the setpoint into the wall, too much moves
+    it out; at rest the offset is (f_des - f) / K (thesis K = 24.5, snamd K = 2)."""
+    offsets = {}
+    for df in (-0.25, 0.0, 0.25):
+        d = Drive(profile, yaw=1.3, mission={"stuck_time_s": 600.0})
+        d.to_traversal()
+        f_n = d.th.f_des_n + df
+        for _ in range(750):                   # 15 s, several time constants
+            d.step(f=(-f_n, 0.0))
+        assert d.out.contact_normal == "+X"
+        offsets[df] = d.sp_body()[0]           # along C_n = +X: into the wall
+    k = d.cfg.control.contact_adm_k
+    assert offsets[-0.25] == pytest.approx(0.25 / k, rel=1e-4)        # f < f_des: in
+    assert offsets[0.0] == pytest.approx(0.0, abs=1e-5)
+    assert offsets[0.25] == pytest.approx(-0.25 / k, rel=1e-4)        # f > f_des: out
+
+
+def test_thesis_lambda_advance_is_d_step_from_the_current_position():
+    yaw = 2.5
+    d = Drive("thesis", yaw=yaw)
+    d.to_traversal()
+    lam_w = d.rot @ AXES["+Y"]
+    for k in range(30):
+        out = d.step(f=(-1.25, 0.0), pos=d.pos + 0.004 * (k % 3) * lam_w)
+        assert d.sp_body()[1] == pytest.approx(d.th.d_step_m, abs=1e-12)
+        assert not out.vel_ff_xy_m_s.any() and not out.acc_ff_xy_m_s2.any()   # no ff
+
+
+def test_snamd_lambda_carrot_moves_at_the_traverse_speed():
+    d = Drive("snamd", yaw=-2.0, mission={"stuck_time_s": 600.0})
+    d.to_traversal()
+    v = d.cfg.control.traverse_speed_m_s
+    lam_w = d.rot @ AXES["+Y"]
+    for n in range(1, 121):                     # the vehicle held back: the carrot leads
+        out = d.step(f=(-1.25, 0.0))
+        assert d.sp_body()[1] == pytest.approx(min(n * v * DT, d.th.d_step_m), abs=1e-12)
+        np.testing.assert_allclose(out.vel_ff_xy_m_s, v * lam_w, atol=1e-15)
+    lead = d.sp_body()[1]
+    for _ in range(20):                         # a vehicle moving at that speed: steady lead
+        d.step(f=(-1.25, 0.0), pos=d.pos + v * DT * lam_w)
+        assert d.sp_body()[1] == pytest.approx(lead, abs=1e-12)
+    d.step(f=(-1.25, 0.0), pos=d.pos + 0.5 * lam_w)   # one that overtakes it
+    assert d.sp_body()[1] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_snamd_contact_force_feed_forward():
+    """f_des straight into the wall as PX4 acceleration, plus the expected sliding friction
+    along lambda; both fade with the contact (share f_n / f_release)."""
+    d = Drive("snamd", yaw=0.6, mission={"stuck_time_s": 600.0})
+    d.to_traversal()
+    m, mu = d.cfg.vehicle.mass_kg, d.cfg.wrench.contact_friction
+    cn_w, lam_w = d.rot @ AXES["+X"], d.rot @ AXES["+Y"]
+    for f_n in (2.0, 1.25, 0.4, 0.2):
+        acc = d.step(f=(-f_n, 0.0)).acc_ff_xy_m_s2
+        share = min(f_n / d.th.f_release_n, 1.0)
+        assert acc @ cn_w == pytest.approx(share * d.th.f_des_n / m, abs=1e-12)
+        assert acc @ lam_w == pytest.approx(share * mu * f_n / m, abs=1e-12)
+    # the thesis has none
+    t = Drive("thesis", yaw=0.6)
+    t.to_traversal()
+    assert not t.step(f=(-2.0, 0.0)).acc_ff_xy_m_s2.any()
+
+
+@pytest.mark.parametrize("profile", ["thesis", "snamd"])
+def test_setpoint_stays_within_d_step_of_the_vehicle(profile):
+    """Eq 3.11 on every tick, whatever the inputs: |sp - pos| <= d_step per body axis."""
+    rng = np.random.default_rng(7)
+    d = Drive(profile, pos=(0.0, 0.0), yaw=0.0)
+    seen = set()
+    sp = d.pos.copy()
+    hold = 0
+    for _ in range(3000):
+        if hold == 0:                           # inputs held for a random while
+            hold = int(rng.integers(1, 40))
+            f = rng.normal(0.0, 1.5, 2) if rng.random() < 0.7 else np.zeros(2)
+            gc = tuple(bool(b) for b in rng.random(4) < 0.5)
+        hold -= 1
+        # a sluggish, jolted vehicle, and sometimes a big jump (a collision)
+        jump = rng.normal(0.0, 0.3, 2) if rng.random() < 0.02 else np.zeros(2)
+        out = d.step(f=f, yaw_rate=float(rng.normal(0.0, 0.3)), gc=gc,
+                     pos=d.pos + 0.2 * (sp - d.pos) + rng.normal(0.0, 0.005, 2) + jump,
+                     yaw=wrap_2pi(d.yaw + float(rng.normal(0.0, 0.03))))
+        seen.add(out.state)
+        if out.state == State.DONE:
+            break
+        sp = out.setpoint_xy_m
+        assert np.all(np.abs(d.sp_body()) <= d.th.d_step_m + 1e-9), (out.state, d.sp_body())
+        assert 0.0 <= out.yaw_sp_rad < 2 * math.pi
+    assert {State.EXPLORATION, State.TACTILE_TRAVERSAL, State.TACTILE_TURNING} <= seen
+
+
+# --------------------------------------------------------------------------- snamd: face end
+
+
+def follow_face(d: Drive, seconds: float, f_n: float = 1.25, gc=FRONT,
+                speed: float | None = None) -> FsmOutput:
+    """Slide along lambda (= +Y body, C_n = +X) at ``speed``, pressing with ``f_n``."""
+    v = d.cfg.control.traverse_speed_m_s if speed is None else speed
+    for _ in range(int(round(seconds / DT))):
+        out = d.step(f=(-f_n, 0.0), gc=gc, pos=d.move([0.0, v * DT]))
+        if out.state != State.TACTILE_TRAVERSAL:
+            return out
+    return out
+
+
+def rim_point_w(d: Drive, guard: int) -> np.ndarray:
+    """Where guard ``guard`` touches a wall on +X (rest geometry), world frame."""
+    c = d.geom.guard_centres_body_m()[guard]
+    return d.pos + d.rot @ (c + d.geom.guard_radius_m * AXES["+X"])
+
+
+def run_to_pivot(yaw0: float = 0.4):
+    """A face followed for 2 s; its end: the leading (front-left) guard leaves, then the
+    trailing (front-right) one. Returns the drive (pivot just started) and the trailing
+    guard's rim point at its last touch."""
+    d = Drive("snamd", pos=(1.0, 2.0), yaw=yaw0)
+    d.to_traversal(gc=FRONT)
+    assert d.fsm._leading_guard() == FL and d.fsm._trailing_guard() == FR
+    out = follow_face(d, 2.0)
+    assert out.state == State.TACTILE_TRAVERSAL
+    edge = None
+    for _ in range(8):
+        out = d.step(f=(-1.0, 0.0), gc=(False, False, False, True), pos=d.move([0, 0.0024]))
+        edge = rim_point_w(d, FR)
+    for _ in range(10):
+        out = d.step(f=(0.0, 0.0), gc=NONE, pos=d.move([0, 0.0024]))
+        if out.state == State.TACTILE_TURNING:
+            return d, edge, out
+    raise AssertionError("no pivot")
+
+
+def test_snamd_face_end_light_touch_when_the_leading_guard_leaves():
+    d = Drive("snamd", pos=(1.0, 2.0), yaw=0.4)
+    d.to_traversal(gc=FRONT)
+    out = follow_face(d, 2.0)
+    m = d.cfg.vehicle.mass_kg
+    cn_w = d.rot @ AXES["+X"]
+    assert out.acc_ff_xy_m_s2 @ cn_w == pytest.approx(d.th.f_des_n / m)
+    pushes = []
+    for _ in range(10):                          # the front-left guard has left the face
+        out = d.step(f=(-1.0, 0.0), gc=(False, False, False, True), pos=d.move([0, 0.0024]))
+        assert out.state == State.TACTILE_TRAVERSAL and out.contact_normal == "+X"
+        pushes.append(out.acc_ff_xy_m_s2 @ cn_w * m)
+    # after contact_lost_s (0.1 s, 5 ticks) it presses lightly (0.8 N), so the trailing
+    # guard's moment does not twist the vehicle round the edge before it gets there
+    n_full = sum(1 for p in pushes if p == pytest.approx(d.th.f_des_n))
+    assert 4 <= n_full <= 6
+    assert all(p == pytest.approx(d.fsm.PAST_END_F_N) for p in pushes[n_full:])
+    assert d.th.f_des_n > d.fsm.PAST_END_F_N
+
+
+def test_snamd_pivot_about_the_edge_with_the_trailing_guard():
+    yaw0 = 0.4
+    d, edge, out = run_to_pivot(yaw0)
+    assert f"wall ended: pivot about ({edge[0]:.3f}, {edge[1]:.3f})" in out.events
+    np.testing.assert_allclose(d.fsm._pivot_w, edge, atol=1e-9)
+    # the edge is where the trailing guard's rim left the face: on the face line
+    face_n = float(rim_point_w(d, FR) @ (d.rot @ AXES["+X"]))
+    assert edge @ (d.rot @ AXES["+X"]) == pytest.approx(face_n, abs=1e-9)
+    # the pivot: the centre's offset from the edge as it is now, pressed PIVOT_PRESS_M
+    # further onto the edge (from the trailing guard's centre, which has slid on 12 mm past
+    # the edge since it left it)
+    c_b = d.geom.guard_centres_body_m()[FR]
+    c_w0 = d.pos + d.rot @ c_b
+    press = d.fsm.PIVOT_PRESS_M * (edge - c_w0) / np.linalg.norm(edge - c_w0)
+    radius = float(np.linalg.norm(d.pos + press - edge))
+    guard_to_edge = float(np.linalg.norm(c_w0 + press - edge))
+    assert guard_to_edge < d.geom.guard_radius_m        # the rim is pressed onto the edge
+    d.track()
+    step = d.th.turn_rate_rad_s * DT
+    yaw_start = d.yaw
+    m = d.cfg.vehicle.mass_kg
+    prev_sp = d.pos.copy()
+    lock = None
+    for n in range(1, 150):                     # ~45 deg, no contact yet
+        out = d.step()
+        assert out.state == State.TACTILE_TURNING
+        sp = out.setpoint_xy_m
+        arm = sp - edge
+        # the centre orbits the edge at a fixed radius, locked to the (clockwise) yaw
+        assert np.linalg.norm(arm) == pytest.approx(radius, abs=1e-9)
+        rel_b = rot_body_to_world(out.yaw_sp_rad).T @ arm
+        lock = rel_b if lock is None else lock
+        np.testing.assert_allclose(rel_b, lock, atol=1e-9)
+        assert angle_diff(out.yaw_sp_rad, yaw_start) == pytest.approx(-n * step, abs=1e-9)
+        # velocity feed-forward: clockwise tangent, |v| = psi_dot_c r; yaw-rate ff likewise
+        np.testing.assert_allclose(out.vel_ff_xy_m_s, -d.th.turn_rate_rad_s * rot90(arm),
+                                   atol=1e-12)
+        assert cross(arm, out.vel_ff_xy_m_s) < 0.0
+        if n > 1:                               # (the first: from the traversal setpoint)
+            np.testing.assert_allclose(out.setpoint_xy_m - prev_sp, out.vel_ff_xy_m_s * DT,
+                                       atol=1e-5)
+        assert out.yaw_rate_ff_rad_s == -d.th.turn_rate_rad_s
+        # the gentle push keeping the pivot guard on the edge: towards the edge
+        c_w = d.pos + d.rot @ d.geom.guard_centres_body_m()[FR]
+        u = (edge - c_w) / np.linalg.norm(edge - c_w)
+        np.testing.assert_allclose(out.acc_ff_xy_m_s2, d.fsm.PIVOT_PUSH_N / m * u, atol=1e-12)
+        prev_sp = sp.copy()
+        d.track()
+        # a vehicle on the orbit keeps the trailing guard on the edge: its centre stays
+        # where it was relative to the edge, pressed on
+        c_w = d.pos + d.rot @ c_b
+        assert np.linalg.norm(c_w - edge) == pytest.approx(guard_to_edge, abs=1e-9)
+    assert angle_diff(d.yaw, yaw_start) == pytest.approx(-149 * step, abs=1e-9)   # ~44 deg
+
+
+def test_snamd_pivot_ends_when_the_leading_guard_touches_after_turn_min():
+    d, edge, out = run_to_pivot(0.4)
+    d.track()
+    yaw_start = d.yaw
+    face = out.face_id
+    step = d.th.turn_rate_rad_s * DT
+    n = 0
+    while True:                                  # the leading guard touches all along
+        out = d.step(gc=(True, False, False, False))
+        n += 1
+        if out.state != State.TACTILE_TURNING:
+            break
+        d.track()
+        assert n < 400
+    turned = n * step
+    # not before turn_min (40 deg): the leading guard touching the edge itself early on
+    # is not the next face
+    assert math.radians(d.th.turn_min_deg) <= turned < math.radians(d.th.turn_min_deg) + 2 * step
+    assert out.state == State.TACTILE_TRAVERSAL
+    assert "next face: leading guard touches" in out.events[-1]
+    assert out.contact_normal == "+X" and out.face_id == face + 1
+    # the new face's lambda is the old one turned clockwise by the pivot
+    lam_new = rot_body_to_world(d.yaw) @ AXES["+Y"]
+    lam_old = rot_body_to_world(yaw_start) @ AXES["+Y"]
+    assert math.atan2(cross(lam_old, lam_new), lam_old @ lam_new) == pytest.approx(
+        -turned, abs=2 * step)
+    # after a pivot the yaw is held at once (no compliant settling on a single guard): a
+    # body twisted 0.1 rad away is not followed (compliant, 0.06 rad in 0.2 s)
+    yaw_hold = out.yaw_sp_rad
+    d.track()
+    moved = []
+    for _ in range(10):
+        out = d.step(f=(-1.25, 0.0), gc=FRONT, yaw=wrap_2pi(yaw_hold + 0.1))
+        moved.append(angle_diff(out.yaw_sp_rad, yaw_hold))
+    assert max(moved) < 0.001
+    # resisted: the integral on the yaw error turns the setpoint back against the twist
+    np.testing.assert_allclose(np.diff(moved), -d.fsm.YAW_I_PER_S * 0.1 * DT, rtol=0.03)
+
+
+@pytest.mark.parametrize("how", ["press", "blocked"])
+def test_snamd_pivot_also_ends_on_a_press_or_a_blocked_yaw(how):
+    d, _, _ = run_to_pivot(0.4)
+    d.track()
+    n = 0
+    while d.out.state == State.TACTILE_TURNING:
+        if how == "press":
+            # the next face pushes the guard harder than f_psi0 along C_n
+            d.step(f=(-1.7, 0.0))
+            d.track()
+        else:
+            # the next face stops the rotation: the body stays at its yaw
+            yaw = d.yaw
+            d.step()
+            d.track()
+            d.yaw = yaw
+        n += 1
+        assert n < 400
+    out = d.out
+    turned = math.degrees(d.fsm.turned_rad)
+    assert out.state == State.TACTILE_TRAVERSAL and out.contact_normal == "+X"
+    if how == "press":
+        assert "next face: force above f_psi0" in out.events[-1]
+        # at turn_min, plus 0.3 s of pressing
+        assert d.th.turn_min_deg + 4.0 <= turned <= d.th.turn_min_deg + 5.5
+    else:
+        assert "next face: yaw blocked" in out.events[-1]
+        assert d.th.turn_min_deg <= turned <= d.th.turn_min_deg + 5.5
+
+
+def test_snamd_pivot_past_turn_max_recovers_then_explores_towards_the_wall():
+    yaw0 = 0.4
+    d, _, _ = run_to_pivot(yaw0)
+    cn_w, lam_w = rot_body_to_world(yaw0) @ AXES["+X"], rot_body_to_world(yaw0) @ AXES["+Y"]
+    d.track()
+    n = 0
+    while d.out.state == State.TACTILE_TURNING:
+        d.step()
+        n += 1
+        if d.out.state == State.TACTILE_TURNING:
+            d.track()
+        assert n < 700
+    out = d.out
+    assert out.state == State.RECOVER
+    assert f"turned {d.th.turn_max_deg:g} deg without contact" in out.events[-1]
+    assert "recover attempt 1" in out.events[0]
+    assert math.degrees(d.fsm.turned_rad) >= d.th.turn_max_deg
+    # back off along -C_n of the last good face (world), yaw held
+    start = d.pos.copy()
+    yaw_held = out.yaw_sp_rad
+    backoff, skip = d.cfg.mission.recover_backoff_m, d.cfg.mission.recover_skip_m
+    target1 = start - backoff * cn_w
+    phases = []
+    for _ in range(40):
+        d.step()
+        if d.out.state != State.RECOVER:
+            break
+        phases.append((d.fsm.recover_phase, d.out.setpoint_xy_m.copy()))
+        assert d.out.yaw_sp_rad == yaw_held
+        assert np.all(np.abs(d.sp_body()) <= d.th.d_step_m + 1e-9)
+        d.track()
+    np.testing.assert_allclose(phases[0][1], target1, atol=1e-9)       # 0.25 m: in reach
+    assert phases[0][0] == 1
+    # then along lambda, past the trap
+    ph2 = [sp for ph, sp in phases if ph == 2]
+    assert ph2
+    np.testing.assert_allclose(ph2[-1], target1 + skip * lam_w, atol=1e-9)
+    assert all((sp - target1) @ lam_w > 0.0 for sp in ph2)
+    # then Exploration towards the wall, along its normal
+    out = d.out
+    assert out.state == State.EXPLORATION
+    assert "recovered, back to the wall" in out.events[-1]
+    np.testing.assert_allclose(d.fsm.line_dir, cn_w, atol=1e-12)
+    p0 = d.pos.copy()
+    for _ in range(30):
+        out = d.step()
+        d.track()
+    assert (d.pos - p0) @ cn_w == pytest.approx(30 * d.cfg.control.explore_speed_m_s * DT,
+                                                rel=0.01)
+    assert abs((d.pos - p0) @ lam_w) < 1e-9
+    # a wall that is no longer there: searching stops after backoff + RECOVER_SEARCH_M
+    limit = d.cfg.mission.recover_backoff_m + d.fsm.RECOVER_SEARCH_M
+    while d.out.state == State.EXPLORATION:
+        d.step()
+        d.track()
+    assert d.out.state == State.RECOVER
+    assert "no wall where it was after a recovery" in d.out.events[-1]
+    assert (d.pos - p0) @ cn_w == pytest.approx(limit, abs=0.01)
+
+
+def test_snamd_guard_caught_in_a_gap_recovers():
+    """Past the face end (leading guard gone) on a face followed a while, something right
+    ahead along lambda: the guard has dropped into a slot narrower than the vehicle.
+    Not a concave corner: hop over it."""
+    yaw0 = -0.3
+    d = Drive("snamd", pos=(0.0, 0.0), yaw=yaw0)
+    d.to_traversal(gc=FRONT)
+    follow_face(d, 2.0)
+    for _ in range(6):
+        d.step(f=(-1.0, 0.0), gc=(False, False, False, True), pos=d.move([0, 0.0024]))
+    assert d.fsm._past_end
+    out = d.step(f=(-0.8, -1.8), gc=(True, False, False, True))      # obstacle ahead, +Y
+    assert out.state == State.RECOVER and out.contact_normal == "+X"
+    assert "guard caught in a gap" in out.events[-1]
+    cn_w = rot_body_to_world(yaw0) @ AXES["+X"]
+    np.testing.assert_allclose(d.fsm.recover_target,
+                               d.pos - d.cfg.mission.recover_backoff_m * cn_w, atol=1e-12)
+    # before the face end, the same force is a concave corner
+    e = Drive("snamd", pos=(0.0, 0.0), yaw=yaw0)
+    e.to_traversal(gc=FRONT)
+    follow_face(e, 2.0)
+    out = e.step(f=(-0.8, -1.8), gc=(True, False, False, True))
+    assert out.state == State.TACTILE_TRAVERSAL and out.contact_normal == "+Y" and out.corner
+
+
+def test_snamd_contact_lost_without_an_edge_recovers():
+    """Rigid vehicle (no guard data) losing the wall: the trailing guard is taken to be
+    on the face while the force says contact, so there is an edge and it pivots. With guard
+    data that never showed a guard touching, there is no edge to pivot about: Recover."""
+    d = Drive("snamd", yaw=0.0)
+    d.to_traversal()
+    follow_face(d, 1.5, gc=None)
+    for _ in range(10):
+        out = d.step(f=(0.0, 0.0), pos=d.move([0, 0.0024]))
+        if out.state != State.TACTILE_TRAVERSAL:
+            break
+    assert out.state == State.TACTILE_TURNING                        # rigid: pivots
+    e = Drive("snamd", yaw=0.0)
+    e.to_traversal(gc=NONE)
+    for _ in range(60):
+        e.step(f=(-1.25, 0.0), gc=NONE)
+    for _ in range(10):
+        out = e.step(f=(0.0, 0.0), gc=NONE)
+        if out.state != State.TACTILE_TRAVERSAL:
+            break
+    assert out.state == State.RECOVER and "contact lost" in out.events[-1]
+
+
+# --------------------------------------------------------------------------- snamd: endings
+
+
+def snagged_wall_run(max_attempts: int | None = None, stuck_s: float = 0.5):
+    """A wall on +X (world +x at yaw 0) at x = 0.5. In Traversal the vehicle is snagged
+    (it does not move); otherwise it tracks its setpoints but cannot pass the wall."""
+    mission = {"stuck_time_s": stuck_s}
+    if max_attempts is not None:
+        mission["recover_max_attempts"] = max_attempts
+    d = Drive("snamd", pos=(0.0, 0.0), yaw=0.0, mission=mission)
+    wall_x = 0.5
+    events = []
+    for _ in range(5000):
+        at_wall = d.pos[0] >= wall_x - 1e-9
+        out = d.step(f=(-2.0, 0.0) if at_wall else (0.0, 0.0))
+        events += out.events
+        if out.state == State.DONE:
+            break
+        if out.state != State.TACTILE_TRAVERSAL:
+            d.track()
+            d.pos[0] = min(d.pos[0], wall_x)
+    return d, events
+
+
+def test_snamd_stuck_gives_up_after_max_recover_attempts():
+    d, events = snagged_wall_run()
+    n = d.cfg.mission.recover_max_attempts
+    assert n == 3
+    attempts = [e for e in events if e.startswith("recover attempt")]
+    assert [e.split(":")[0] for e in attempts] == [f"recover attempt {i}" for i in (1, 2, 3)]
+    assert all("no progress for 0.5 s in contact" in e for e in attempts)
+    assert f"{n} recoveries did not help" in events[-2]
+    out = d.out
+    assert out.state == State.DONE and out.end_reason == EndReason.STUCK_GAVE_UP
+    # each recovery slid along lambda (+y) past the trap before trying the wall again
+    assert d.pos[1] == pytest.approx(n * d.cfg.mission.recover_skip_m, abs=0.01)
+    np.testing.assert_array_equal(out.setpoint_xy_m, d.pos)            # holds there
+    pos = d.pos.copy()
+    for _ in range(5):
+        out = d.step(f=(-2.0, 0.0), pos=pos + [0.05, 0.05])
+        assert out.state == State.DONE and out.end_reason == EndReason.STUCK_GAVE_UP
+        np.testing.assert_array_equal(out.setpoint_xy_m, pos)
+
+
+def test_snamd_no_recover_attempts_allowed_gives_up_at_once():
+    d, events = snagged_wall_run(max_attempts=0)
+    assert not any(e.startswith("recover attempt") for e in events)
+    assert d.out.state == State.DONE and d.out.end_reason == EndReason.STUCK_GAVE_UP
+    assert "0 recoveries did not help" in events[-2]
+    # it gave up where it stuck, at the wall, after stuck_time_s without progress
+    assert d.pos[0] == pytest.approx(0.5) and d.pos[1] == 0.0
+    np.testing.assert_array_equal(d.out.setpoint_xy_m, d.pos)
+
+
+def circle_loop(profile: str, r: float = 0.382, speed: float = 0.3, t_max: float = 12.0):
+    """Contact at P0, then in contact round a circle through P0 (2.4 m) at ``speed``."""
+    d = Drive(profile, pos=(2.0, 1.0), yaw=0.0)
+    d.to_traversal()
+    p0 = d.fsm.first_contact_xy.copy()
+    centre = p0 + [0.0, r]
+    rows = []
+    for k in range(1, int(round(t_max / DT))):
+        a = -math.pi / 2 + speed * k * DT / r
+        pos = centre + r * np.array([math.cos(a), math.sin(a)])
+        out = d.step(f=(-1.25, 0.0), pos=pos)
+        rows.append((float(np.linalg.norm(pos - p0)), speed * k * DT, out))
+        if out.state == State.DONE:
+            break
+    return d, p0, rows
+
+
+def test_snamd_loop_closure():
+    d, p0, rows = circle_loop("snamd")
+    tol, min_travel = d.cfg.mission.loop_tolerance_m, d.cfg.mission.loop_min_travel_m
+    # near the first contact at the start, but too little travel: no closure
+    assert rows[0][0] < tol and rows[0][2].state == State.TACTILE_TRAVERSAL
+    done = [i for i, r in enumerate(rows) if r[2].state == State.DONE]
+    assert done
+    i = done[0]
+    dist, arc, out = rows[i]
+    assert out.end_reason == EndReason.LOOP_CLOSED
+    assert dist < tol and arc >= min_travel
+    # the first tick back within tolerance after min_travel
+    assert all(r[0] >= tol or r[1] < min_travel for r in rows[:i])
+    assert any(e.startswith("loop closed after") for e in out.events)
+    np.testing.assert_array_equal(out.setpoint_xy_m, d.pos)
+    assert d.fsm.travel_m == pytest.approx(arc, rel=0.01)
+
+
+def test_thesis_has_no_loop_closure():
+    _, _, rows = circle_loop("thesis", t_max=10.0)
+    assert all(r[2].state == State.TACTILE_TRAVERSAL for r in rows)
+
+
+@pytest.mark.parametrize("profile", ["thesis", "snamd"])
+def test_max_time_ends_the_mission(profile):
+    d = Drive(profile, pos=(0.3, 0.4), yaw=1.0, t0=100.0, mission={"max_time_s": 1.0})
+    for _ in range(50):
+        out = d.step(pos=d.pos + [0.001, 0.0])
+        assert out.state == State.EXPLORATION
+    out = d.step(pos=d.pos + [0.001, 0.0])            # t = t_start + 1.0
+    assert out.state == State.DONE and out.end_reason == EndReason.MAX_TIME
+    assert "max_time" in out.events[-1]
+    hold, yaw_hold = out.setpoint_xy_m.copy(), out.yaw_sp_rad
+    np.testing.assert_array_equal(hold, d.pos)
+    for _ in range(20):
+        out = d.step(f=(-3.0, 0.0), yaw_rate=1.0, pos=d.pos + [0.01, 0.02], yaw=2.0)
+        assert out.state == State.DONE and out.end_reason == EndReason.MAX_TIME
+        np.testing.assert_array_equal(out.setpoint_xy_m, hold)
+        assert out.yaw_sp_rad == yaw_hold
+
+
+@pytest.mark.parametrize("profile", ["thesis", "snamd"])
+def test_stop_holds_where_the_vehicle_last_was(profile):
+    d = Drive(profile, pos=(0.3, 0.4), yaw=1.0)
+    d.to_traversal()
+    d.step(f=(-1.6, 0.0), pos=d.move([0.0, 0.01]))
+    last = d.pos.copy()
+    events = d.fsm.stop(d.t)
+    assert events == ["state TACTILE_TRAVERSAL -> DONE (stopped)"]
+    for _ in range(5):
+        out = d.step(f=(-2.0, 0.0), pos=d.pos + [0.1, 0.0])
+        assert out.state == State.DONE and out.end_reason == EndReason.STOPPED
+        np.testing.assert_array_equal(out.setpoint_xy_m, last)
+    assert d.fsm.stop(d.t) == []                                        # once
+    assert d.fsm.stop(d.t, EndReason.FAULT) == [] and d.fsm.end_reason == EndReason.STOPPED
+
+
+def test_stop_before_the_first_step_holds_the_vehicle_where_it_is():
+    d = Drive("snamd", pos=(5.0, -4.0), yaw=2.0)
+    d.fsm.stop(0.0)
+    out = d.step()
+    assert out.state == State.DONE and out.end_reason == EndReason.STOPPED
+    np.testing.assert_allclose(out.setpoint_xy_m, d.pos, atol=1e-9)
+    assert abs(angle_diff(out.yaw_sp_rad, d.yaw)) < 1e-9
+
+
+# --------------------------------------------------------------------------- yaw
+
+
+@pytest.mark.parametrize("profile", ["thesis", "snamd"])
+def test_exploration_yaw_is_compliant(profile):
+    """Eq 3.7: an external yaw (a guard touching obliquely) turns the desired yaw with it,
+    critically damped at wn = 10 rad/s."""
+    yaw0, dpsi = 0.8, 0.2
+    d = Drive(profile, yaw=yaw0)
+    d.step()
+    wn = d.cfg.control.yaw_adm_wn_rad_s
+    for n in range(1, 40):
+        out = d.step(yaw=yaw0 + dpsi)
+        assert out.state == State.EXPLORATION
+        expect = yaw0 + dpsi * critically_damped_step(wn, n * DT)
+        assert out.yaw_sp_rad == pytest.approx(expect, abs=1e-9)
+
+
+def test_snamd_traversal_yaw_compliant_while_settling_then_held():
+    yaw0, dpsi = 0.8, 0.1
+    d = Drive("snamd", yaw=yaw0, mission={"stuck_time_s": 600.0})
+    d.to_traversal()
+    wn = d.cfg.control.yaw_adm_wn_rad_s
+    settle_ticks = int(round(d.th.contact_settle_s / DT))
+    # the first contact_settle_s: compliant, it conforms to the wall (two-point contact)
+    for n in range(1, 21):
+        out = d.step(f=(-1.5, 0.0), yaw=yaw0 + dpsi)
+        assert out.yaw_sp_rad == pytest.approx(
+            yaw0 + dpsi * critically_damped_step(wn, n * DT), abs=1e-6)
+    for _ in range(settle_ticks):
+        out = d.step(f=(-1.5, 0.0), yaw=yaw0 + dpsi)
+    # conformed to the wall by the end of the settling time, and held from there
+    hold = out.yaw_sp_rad
+    assert hold == pytest.approx(yaw0 + dpsi, abs=1e-4)
+    # settled: held. A moment twisting the body further is resisted, not followed: an
+    # integral on the error turns the setpoint the other way at 0.7 (rad/s)/rad
+    twist = 0.05
+    for n in range(1, 51):
+        out = d.step(f=(-1.5, 0.0), yaw=hold + twist)
+        assert out.yaw_sp_rad == pytest.approx(hold - d.fsm.YAW_I_PER_S * twist * n * DT,
+                                               abs=1e-4)
+
+
+def test_thesis_traversal_yaw_stays_compliant():
+    yaw0 = 0.8
+    d = Drive("thesis", yaw=yaw0)
+    d.to_traversal()
+    wn = d.cfg.control.yaw_adm_wn_rad_s
+    for _ in range(100):                                  # long after any settling
+        d.step(f=(-1.5, 0.0))
+    for n in range(1, 30):
+        out = d.step(f=(-1.5, 0.0), yaw=yaw0 - 0.1)
+        assert out.yaw_sp_rad == pytest.approx(
+            yaw0 - 0.1 * critically_damped_step(wn, n * DT), abs=1e-6)
+
+
+def wall_alignment_run(p0, yaw0: float, alpha: float, seconds: float = 8.0) -> float:
+    """A wall ``alpha`` off the body's side: sliding along it (C_n = +X, lambda = +Y), the
+    centre drifts towards C_n by tan(alpha) per metre. The vehicle tracks its yaw setpoint.
+    Returns the final yaw setpoint minus the start yaw."""
+    d = Drive("snamd", pos=p0, yaw=yaw0, mission={"stuck_time_s": 600.0})
+    d.to_traversal()
+    for _ in range(int(round(d.th.contact_settle_s / DT)) + 1):
+        d.step(f=(-1.25, 0.0))
+    v = d.cfg.control.traverse_speed_m_s
+    drift = rot_body_to_world(yaw0) @ (np.array([math.tan(alpha), 1.0]) * v * DT)
+    for _ in range(int(round(seconds / DT))):
+        out = d.step(f=(-1.25, 0.0), pos=d.pos + drift, yaw=d.out.yaw_sp_rad)
+        assert out.state == State.TACTILE_TRAVERSAL
+    return angle_diff(out.yaw_sp_rad, yaw0)
+
+
+def test_snamd_held_yaw_turns_by_the_measured_wall_angle():
+    """The first fit, over ALIGN_SPAN_M of path, turns the held yaw by the wall's angle:
+    a centre drifting towards C_n as it slides along lambda means the wall is turned
+    clockwise from lambda, so the yaw turns clockwise by atan(drift per metre)."""
+    alpha = math.radians(5.0)
+    # ALIGN_SPAN_M (0.25 m) of path at 0.12 m/s, plus 0.6 s to ramp 5 deg at 0.15 rad/s
+    span_s = 3.0
+    turned = wall_alignment_run((0.0, 0.0), 1.0, alpha, seconds=span_s)
+    assert turned == pytest.approx(-alpha, abs=math.radians(0.2))
+    # below the 2 deg dead band: nothing
+    assert wall_alignment_run((0.0, 0.0), 1.0, math.radians(1.5), seconds=span_s) \
+        == pytest.approx(0.0, abs=1e-6)
+
+
+def test_snamd_held_yaw_alignment_settles_on_the_wall_angle_anywhere():
+    alpha = math.radians(5.0)
+    for p0 in ((0.0, 0.0), (1.0, 2.0), (10.0, 10.0), (-30.0, 20.0)):
+        turned = wall_alignment_run(p0, 1.0, alpha)
+        # within the alignment's own 2 deg dead band
+        assert turned == pytest.approx(-alpha, abs=math.radians(2.0)), (p0, turned)
+
+
+def test_yaw_is_wrap_safe_across_zero():
+    # compliant: +0.02 rad across 2 pi -> 0 is a small step, not a turn the long way
+    yaw0 = 2 * math.pi - 0.01
+    d = Drive("snamd", yaw=yaw0)
+    d.step()
+    wn = d.cfg.control.yaw_adm_wn_rad_s
+    for n in range(1, 60):
+        out = d.step(yaw=0.01)
+        assert 0.0 <= out.yaw_sp_rad < 2 * math.pi
+        assert angle_diff(out.yaw_sp_rad, yaw0) == pytest.approx(
+            0.02 * critically_damped_step(wn, n * DT), abs=1e-9)
+    # thesis turning clockwise through 0
+    d = Drive("thesis", yaw=0.02)
+    d.step()
+    d.step(yaw_rate=-0.5)
+    prev = d.out.yaw_sp_rad
+    step = d.th.turn_rate_rad_s * DT
+    for _ in range(20):
+        out = d.step()
+        assert 0.0 <= out.yaw_sp_rad < 2 * math.pi
+        assert angle_diff(out.yaw_sp_rad, prev) == pytest.approx(-step, abs=1e-12)
+        prev = out.yaw_sp_rad
+    assert prev > math.pi                                   # it is on the other side of 0
+    # snamd held yaw at 2 pi - 0.002, the body jittering across 0
+    d = Drive("snamd", yaw=2 * math.pi - 0.002, mission={"stuck_time_s": 600.0})
+    d.to_traversal()
+    for _ in range(int(round(d.th.contact_settle_s / DT)) + 1):
+        d.step(f=(-1.5, 0.0))
+    hold = d.out.yaw_sp_rad
+    for k in range(100):
+        out = d.step(f=(-1.5, 0.0), yaw=wrap_2pi(-0.002 + 0.003 * (-1) ** k))
+        assert 0.0 <= out.yaw_sp_rad < 2 * math.pi
+        assert abs(angle_diff(out.yaw_sp_rad, hold)) < 1e-3
+
+
+def test_snamd_pivot_yaw_is_wrap_safe():
+    d, _, _ = run_to_pivot(yaw0=0.3)
+    d.track()
+    step = d.th.turn_rate_rad_s * DT
+    prev = d.yaw
+    for _ in range(120):                          # 36 deg clockwise from 0.3 rad: past 0
+        out = d.step()
+        assert 0.0 <= out.yaw_sp_rad < 2 * math.pi
+        assert angle_diff(out.yaw_sp_rad, prev) == pytest.approx(-step, abs=1e-9)
+        prev = out.yaw_sp_rad
+        d.track()
+    assert prev > math.pi
+
+
+# --------------------------------------------------------------------------- thesis
+
+
+def test_thesis_state_machine_ignores_f_release():
+    """The thesis never tests for a lost contact, so f_release (no longer pinned by the
+    thesis profile) changes nothing it does."""
+    rng = np.random.default_rng(3)
+    inputs = []
+    pos = np.zeros(2)
+    for _ in range(600):
+        pos = pos + rng.normal(0.0, 0.005, 2)
+        inputs.append((rng.normal(0.0, 1.2, 2), float(rng.normal(0.0, 0.25)), pos.copy()))
+    outs = []
+    for f_release in (0.0, 0.4, 1.5):
+        d = Drive("thesis", thresholds={"f_release_n": f_release})
+        outs.append([d.step(f=f, yaw_rate=yr, pos=p) for f, yr, p in inputs])
+    states = {o.state for o in outs[0]}
+    assert {State.EXPLORATION, State.TACTILE_TRAVERSAL, State.TACTILE_TURNING} <= states
+    for a, b, c in zip(*outs, strict=True):
+        assert a.state == b.state == c.state
+        assert a.setpoint_xy_m.tobytes() == b.setpoint_xy_m.tobytes() \
+            == c.setpoint_xy_m.tobytes()
+        assert a.yaw_sp_rad == b.yaw_sp_rad == c.yaw_sp_rad
+        assert a.contact_normal == b.contact_normal == c.contact_normal
