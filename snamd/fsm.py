@@ -188,6 +188,7 @@ class SnamFsm:
         self.recover_attempts = 0
         self.recover_phase = 0
         self.recover_target = np.zeros(2)
+        self._recover_skip_m = 0.0
         self.recover_t = 0.0
         self.first_contact_xy: np.ndarray | None = None
         self.travel_m = 0.0
@@ -232,7 +233,10 @@ class SnamFsm:
         self._enter(State.TACTILE_TURNING, t, events, why)
 
     def _start_recover(self, t: float, pos: np.ndarray, yaw: float, events: list[str],
-                       why: str) -> None:
+                       why: str, skip: bool = False) -> None:
+        """Back away from the wall (along -C_n of the last face followed a while), then
+        (``skip``: a trap such as a gap) slide ``recover_skip_m`` along its lambda past it,
+        then explore back towards the wall."""
         if not self.ms.recover_enabled:
             self._finish(EndReason.STUCK_GAVE_UP, t, events, pos)
             return
@@ -248,6 +252,7 @@ class SnamFsm:
             self.good_cn_world = rot @ cn_b
             self.good_lam_world = rot @ AXES[MOVE_DIRECTION[self.cn or "+X"]]
         self.recover_phase = 1
+        self._recover_skip_m = self.ms.recover_skip_m if skip else 0.0
         self.recover_target = pos - self.ms.recover_backoff_m * self.good_cn_world
         self.recover_t = t
         events.append(f"recover attempt {self.recover_attempts}: {why}")
@@ -441,7 +446,8 @@ class SnamFsm:
             # the face ended under the leading guard and something is right ahead of it:
             # the guard has dropped into a gap narrower than the vehicle (the thesis'
             # drone stuck in a slot as wide as a guard). Hop over it.
-            self._start_recover(inp.t_s, pos, inp.yaw_rad, events, "guard caught in a gap")
+            self._start_recover(inp.t_s, pos, inp.yaw_rad, events, "guard caught in a gap",
+                                skip=True)
             return
         # a wall ahead along lambda: a concave corner. Algorithm 3 also tests the other
         # sign (a force from behind); both profiles ignore it: with the thesis' 50-sample
@@ -552,9 +558,11 @@ class SnamFsm:
         c_w = pos + rot @ g.guard_centres_body_m(b)[guard]
         # the face's own frame, fixed when the face is first learnt (the body itself may be
         # deflected, and turning the frame about the world origin would move the line)
-        if self._face_frame is None:
+        if self._face_frame is None and learn:
+            # fixed once the vehicle has conformed to the face (settled traversal)
             self._face_frame = (rot @ AXES[self.cn], rot @ AXES[self.lam])
-        cn_w, lam_w = self._face_frame
+        cn_w, lam_w = self._face_frame if self._face_frame is not None else (
+            rot @ AXES[self.cn], rot @ AXES[self.lam])
         rim_n = float(c_w @ cn_w) + g.guard_radius_m
         if learn:
             self._face_n = rim_n if self._face_n is None else \
@@ -714,7 +722,7 @@ class SnamFsm:
         if self.recover_phase == 1 and (near or timeout):
             self.recover_phase = 2
             self.recover_t = inp.t_s
-            self.recover_target = self.recover_target + self.ms.recover_skip_m * lam_w
+            self.recover_target = self.recover_target + self._recover_skip_m * lam_w
         elif self.recover_phase == 2 and (near or timeout):
             self.contact_adm.reset()
             self.cn = None
