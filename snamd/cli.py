@@ -61,10 +61,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments are one line (and exit 2), like every other snamd error."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="snamd", description=(
+    p = _Parser(prog="snamd", description=(
         "Tactile navigation and mapping for a collision-resilient quadrotor (SNAM)."))
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     s = sub.add_parser("sim", help="lock-step simulated mission (core + MuJoCo physics)")
     s.add_argument("--world", default="box", help="bundled world NAME or a world YAML PATH")
     s.add_argument("--out", required=True, help="output folder")

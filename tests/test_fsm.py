@@ -573,17 +573,16 @@ def test_snamd_pivot_ends_when_the_leading_guard_touches_after_turn_min():
     lam_old = rot_body_to_world(yaw_start) @ AXES["+Y"]
     assert math.atan2(cross(lam_old, lam_new), lam_old @ lam_new) == pytest.approx(
         -turned, abs=2 * step)
-    # after a pivot the yaw is held at once (no compliant settling on a single guard): a
-    # body twisted 0.1 rad away is not followed (compliant, 0.06 rad in 0.2 s)
+    # after a pivot the new face starts like any other: compliant for contact_settle_s
+    # (the pivot may end with the leading guard on the next face before the vehicle is
+    # square to it), so a body twisted 0.1 rad away is followed, not resisted
     yaw_hold = out.yaw_sp_rad
     d.track()
     moved = []
     for _ in range(10):
         out = d.step(f=(-1.25, 0.0), gc=FRONT, yaw=wrap_2pi(yaw_hold + 0.1))
         moved.append(angle_diff(out.yaw_sp_rad, yaw_hold))
-    assert max(moved) < 0.001
-    # resisted: the integral on the yaw error turns the setpoint back against the twist
-    np.testing.assert_allclose(np.diff(moved), -d.fsm.YAW_I_PER_S * 0.1 * DT, rtol=0.03)
+    assert np.all(np.diff(moved) > 0) and 0.01 < moved[-1] < 0.1
 
 
 @pytest.mark.parametrize("how", ["press", "blocked"])
@@ -649,11 +648,13 @@ def test_snamd_pivot_past_turn_max_recovers_then_explores_towards_the_wall():
         d.track()
     np.testing.assert_allclose(phases[0][1], target1, atol=1e-9)       # 0.25 m: in reach
     assert phases[0][0] == 1
-    # then along lambda, past the trap
+    # phase 2 (along lambda past a trap) stays put
     ph2 = [sp for ph, sp in phases if ph == 2]
     assert ph2
-    np.testing.assert_allclose(ph2[-1], target1 + skip * lam_w, atol=1e-9)
-    assert all((sp - target1) @ lam_w > 0.0 for sp in ph2)
+    # a turn that found nothing is no trap to slide past: the slide is only for gaps
+    np.testing.assert_allclose(ph2[-1], target1, atol=1e-9)
+    assert skip > 0
+    assert all(abs((sp - target1) @ lam_w) < 1e-9 for sp in ph2)
     # then Exploration towards the wall, along its normal
     out = d.out
     assert out.state == State.EXPLORATION
@@ -759,7 +760,8 @@ def test_snamd_stuck_gives_up_after_max_recover_attempts():
     out = d.out
     assert out.state == State.DONE and out.end_reason == EndReason.STUCK_GAVE_UP
     # each recovery slid along lambda (+y) past the trap before trying the wall again
-    assert d.pos[1] == pytest.approx(n * d.cfg.mission.recover_skip_m, abs=0.01)
+    # no progress is no trap to slide past: it re-approaches where it was
+    assert d.pos[1] == pytest.approx(0.0, abs=0.01)
     np.testing.assert_array_equal(out.setpoint_xy_m, d.pos)            # holds there
     pos = d.pos.copy()
     for _ in range(5):

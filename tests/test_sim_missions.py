@@ -331,8 +331,7 @@ def test_box_loop_closed(box):
 
 
 @pytest.mark.parametrize("side", [
-    pytest.param(0, id="long", marks=pytest.mark.xfail(
-        strict=True, reason="long side 1.2357 m for 1.22 (+1.29 %) vs target within 1 %")),
+    pytest.param(0, id="long"),
     pytest.param(1, id="short"),
 ])
 def test_box_dimension_within_1_percent(box, side):
@@ -342,7 +341,7 @@ def test_box_dimension_within_1_percent(box, side):
         f"{b['map_dims_m'][side]:.4f} m for {b['true_dims_m'][side]:.3f} m")
 
 
-@pytest.mark.xfail(strict=True, reason="area accuracy 98.03 % vs target 99 %")
+@pytest.mark.xfail(strict=True, reason="area accuracy 98.78 % (seed 0) vs target 99 %")
 def test_box_area_accuracy(box):
     assert _box(box)["area_accuracy"] >= BOX_AREA_ACCURACY_MIN
 
@@ -443,7 +442,6 @@ def test_slot_narrow_no_recover_before_front_face_mapped(slot_narrow):
     assert len(recover) == 0, f"Recover at {recover[0]:.2f} s, face mapped at {t_mapped:.2f} s"
 
 
-@pytest.mark.xfail(strict=True, reason="block2.edge3 coverage 72.2 % vs target 80 %")
 def test_slot_guard_front_face_coverage(slot_guard):
     assert _part(slot_guard, "block2.edge3") >= SLOT_GUARD_FRONT_COVERAGE_MIN
 
@@ -503,9 +501,7 @@ def test_cli_malformed_world(tmp_path, kind):
 
 @pytest.mark.parametrize("value", [
     "0", "-5", "nan", "1e9",
-    pytest.param("abc", marks=pytest.mark.xfail(
-        strict=True, reason="argparse prints its 3-line usage before the error (4 lines) "
-                            "vs target a one-line error")),
+    "abc",
 ])
 def test_cli_bad_max_time(tmp_path, value):
     r = _snamd("--world", "box", "--out", str(tmp_path / "out"), "--max-time", value,
