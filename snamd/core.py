@@ -91,7 +91,8 @@ class Core:
         yaw = yaw_from_quat(odom.q_wb)
         rot = rot_body_to_world(yaw)
 
-        f_world, cov_w, arm_f = self.estimator.update(t_s, odom, arms)
+        conformed = self.fsm.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
+        f_world, cov_w, arm_f = self.estimator.update(t_s, odom, arms, conformed)
         f_body = rot.T @ f_world
         cov_b = rot.T @ cov_w @ rot
         f_filt = np.asarray(self.wrench_filter.update(f_body), float)

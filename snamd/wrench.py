@@ -29,7 +29,10 @@ machine turns that into the contact normal ``C_n`` (the body side the obstacle i
 
 3. **Fusion**: a Kalman filter (filterpy) on the world-frame force (a random walk whose rate
    is ``process_sigma_n_s``; the world frame because a wall's force does not turn when the
-   vehicle yaws) with two measurements per tick, the residual and the arm vector. With no
+   vehicle yaws) with two measurements per tick, the residual and the arm vector. Before the
+   vehicle has conformed to a wall (a first hit, at any angle) a single touching guard
+   carries the whole force and its spring moment ``k theta = (c - h) x F`` is used as a
+   scalar measurement instead: exact for any direction, the residual filling in the rest. With no
    arm sensors (a rigid drone, or every IMU dead) it runs on the residual alone and
    detection is slower but still works.
 """
@@ -199,12 +202,18 @@ class WrenchEstimator:
         kf.H = np.eye(2)
         kf.P = np.eye(2) * 1.0
         self.kf = kf
+        self._kf1 = KalmanFilter(dim_x=2, dim_z=1)     # for the one-guard moment update
         self._t: float | None = None
         self.last_arms: ArmForces | None = None
 
-    def update(self, t_s: float, odom: Odometry, arms: ArmAngles | None
-               ) -> tuple[np.ndarray, np.ndarray, ArmForces | None]:
-        """Returns (f_world_n (2,), covariance_world (2, 2), arm forces or None)."""
+    def update(self, t_s: float, odom: Odometry, arms: ArmAngles | None,
+               conformed: bool = True) -> tuple[np.ndarray, np.ndarray, ArmForces | None]:
+        """Returns (f_world_n (2,), covariance_world (2, 2), arm forces or None).
+
+        ``conformed``: the vehicle is square to the wall it touches (Traversal, pivots), so
+        a guard's normal is a body axis. Before that (a first hit, at any angle) a single
+        touching guard is used through its moment alone, which needs no direction.
+        """
         dt = 0.02 if self._t is None else max(t_s - self._t, 1e-4)
         self._t = t_s
         kf = self.kf
@@ -217,10 +226,17 @@ class WrenchEstimator:
             vel_b = rot.T @ np.asarray(odom.vel_enu_m_s[:2], float)
             arm_f = arm_spring_forces(self.geom, bends, self.cfg, vel_b, odom.yaw_rate_rad_s)
             self.last_arms = arm_f
-            if arm_f.n_ok > 0:
-                # arms that are healthy and unbent also say "no force on this guard"
+            touching = np.flatnonzero(arm_f.in_contact)
+            if arm_f.n_ok > 0 and len(touching) == 1 and self.use_odom and not conformed:
+                # one guard carries the whole force: its spring moment about the hinge is
+                # a scalar measurement exact for any direction; the residual does the rest
+                self._moment_update(int(touching[0]), arm_f, rot)
+            elif arm_f.n_ok > 0 and (len(touching) or conformed or not self.use_odom):
+                # arms that are healthy and unbent also say "no force on this guard" - but
+                # not before the vehicle has conformed: a force along an arm (radial) does
+                # not bend it, so there the residual alone speaks
                 cov = arm_f.cov_body_n2
-                if not arm_f.in_contact.any():
+                if not len(touching):
                     cov = np.eye(2) * self.cfg.arm_free_sigma_n**2
                 kf.update(rot @ arm_f.f_body_n, R=rot @ cov @ rot.T)
         if self.use_odom:
@@ -234,6 +250,22 @@ class WrenchEstimator:
             kf.x = np.zeros(2)
             kf.P = np.eye(2)
         return kf.x.copy(), kf.P.copy(), arm_f
+
+    def _moment_update(self, i: int, arm_f: ArmForces, rot: np.ndarray) -> None:
+        """KF update with guard i's spring moment ``k theta = (c - h) x F`` (F: world).
+
+        A frictionless contact force on a circular guard acts through its centre ``c``, so
+        the lever is the arm itself whatever the (unknown) direction of the force."""
+        g = self.geom
+        b = np.nan_to_num(arm_f.bend_rad)
+        lever = g.guard_centres_body_m(b)[i] - g.hinge_body_m[i]
+        h_body = np.array([[-lever[1], lever[0]]])            # moment = h_body @ F_body
+        kf1 = self._kf1
+        kf1.x, kf1.P = self.kf.x, self.kf.P
+        z = np.array([g.stiffness_nm_rad * float(b[i])])
+        kf1.update(z, R=np.array([[(self.cfg.arm_sigma_n * g.lever_m) ** 2]]),
+                   H=h_body @ rot.T)
+        self.kf.x, self.kf.P = kf1.x.copy(), kf1.P.copy()
 
     @property
     def source_label(self) -> str:

@@ -405,13 +405,6 @@ def test_oblique_wall_hit_with_the_odometry_wrench(angle_deg):
     assert first.contact_normal_body == (1.0, 0.0)   # the dominant side at the contact
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the fused wrench mis-reads a 3 N single-guard hit on a wall 40-45 deg off the nose (see "
-    "test_wrench: the arm measurement assumes a body-axis normal; a radial force does not "
-    "bend the arm and the unbent arms pull the estimate towards zero): at 40 deg (true "
-    "(-2.30, -1.93) N) it reads (-0.69, -1.62) N, so the contact is declared on the wrong "
-    "side (C_n = +Y, lambda = -X); at 45 deg (true (-2.12, -2.12) N) it reads "
-    "(-0.90, -0.90) N and the vehicle stays in Exploration, pushing on"))
 @pytest.mark.parametrize("angle_deg", [40.0, 45.0])
 def test_oblique_wall_hit_is_detected(angle_deg):
     rows = _oblique_wall_run(snamd_cfg(), angle_deg)

@@ -297,7 +297,8 @@ def test_a_missing_arm_loses_only_its_guard():
 
 def _wall_run(vehicle: VehicleConfig, yaw: float, f_body: np.ndarray, *,
               arms_mode: str = "bent", cfg: WrenchConfig | None = None,
-              t_on: float = 0.5, t_end: float = 2.0, dt: float = 0.02, ramp_s: float = 0.0):
+              t_on: float = 0.5, t_end: float = 2.0, dt: float = 0.02, ramp_s: float = 0.0,
+              conformed: bool = True):
     """Hover, then from t_on a wall pressing with ``f_body`` (shared by the guards a straight
     wall touches), reached as a step or a linear ramp over ``ramp_s``; the rotors balance it
     (a = 0). Returns (times, world estimates, covariances, true world force, t_on)."""
@@ -320,7 +321,7 @@ def _wall_run(vehicle: VehicleConfig, yaw: float, f_body: np.ndarray, *,
             arms = ArmAngles(t, (None,) * 4)
         else:
             arms = None
-        x, p, _ = est.update(t, odom(t, (0, 0, 0), hover_thrust(-f), yaw), arms)
+        x, p, _ = est.update(t, odom(t, (0, 0, 0), hover_thrust(-f), yaw), arms, conformed)
         ts.append(t)
         xs.append(x)
         ps.append(p)
@@ -426,21 +427,26 @@ def test_noise_free_hover_reads_zero():
 # One guard touching a straight wall whose normal is off the body axes (the usual first
 # contact when exploring into a wall at an angle). Noise-free, consistent odometry gives
 # the exact force, yet the fused estimate settles on a wrong one.
-@pytest.mark.xfail(strict=True, reason=(
-    "fused estimate biased for a single-guard oblique contact: arm_spring_forces always "
-    "takes the guard force's direction d from a body axis (exact only for a wall conformed "
-    "to a body side), so for a guard hit obliquely the arm measurement (k theta / denom) d is "
-    "wrong in size and direction, and it is trusted at arm_sigma_n L / |denom| along d, "
-    "overriding the exact odometry residual: 3 N wall, error 10 % at 10 deg, 22 % at 20, "
-    "36 % at 30, 55 % at 40. At 45 deg the force is radial (no bend) and the 'healthy "
-    "unbent arms say zero' pseudo-measurement (R = arm_free_sigma_n^2 = 0.09 N^2 against "
-    "the residual's 0.1225) keeps only 42 % of it: a 3 N diagonal hit reads 1.27 N"))
 @pytest.mark.parametrize("angle_deg", [10.0, 20.0, 30.0, 40.0, 45.0, 50.0, 60.0, 70.0, 80.0])
 def test_single_guard_oblique_contact_converges_to_the_true_force(angle_deg):
+    """Before the vehicle has conformed to a wall (a first hit, at any angle), a single
+    touching guard enters the fusion through its spring moment alone, which needs no
+    direction: the fused force converges to the true one."""
     f_body = -3.0 * unit(math.radians(angle_deg))     # obstacle at angle_deg, front-left
-    ts, xs, _, f_world, t_on = _wall_run(VehicleConfig(), 0.0, f_body, ramp_s=0.1)
+    ts, xs, _, f_world, t_on = _wall_run(VehicleConfig(), 0.0, f_body, ramp_s=0.1,
+                                         conformed=False)
     err = np.linalg.norm(xs[-1] - f_world) / 3.0
     assert err < 0.05, f"fused {xs[-1]} vs true {f_world}: {err:.0%}"
+
+
+def test_conformed_single_guard_uses_the_body_axis_normal():
+    """Once square to the wall (Traversal, pivots) the arm model's body-axis normal is
+    used: exact for a wall on a body side, biased for an oblique one (here 30 deg), which
+    is why the core only says ``conformed`` in the contact states."""
+    exact = _wall_run(VehicleConfig(), 0.0, -3.0 * unit(0.0), ramp_s=0.1)
+    assert np.linalg.norm(exact[1][-1] - exact[3]) / 3.0 < 0.05
+    oblique = _wall_run(VehicleConfig(), 0.0, -3.0 * unit(math.radians(30.0)), ramp_s=0.1)
+    assert np.linalg.norm(oblique[1][-1] - oblique[3]) / 3.0 > 0.1
 
 
 def test_single_guard_oblique_contact_odometry_only_is_exact():
