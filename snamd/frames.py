@@ -231,6 +231,10 @@ def yaw_from_quat(q_wb: ArrayLike) -> float:
 
 def thrust_axis_world(q_wb: ArrayLike) -> np.ndarray:
     """Body z axis in the world frame, R(q) e3 (the direction of the rotors' thrust)."""
+    if isinstance(q_wb, tuple) and len(q_wb) == 4:      # the per-tick hot path: no arrays
+        w, x, y, z = (float(v) for v in q_wb)
+        return np.array([2.0 * (x * z + w * y), 2.0 * (y * z - w * x),
+                         1.0 - 2.0 * (x * x + y * y)])
     q = _vec(q_wb, 4)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.stack(

@@ -41,12 +41,19 @@ class VehicleGeometry:
         self.stiffness_nm_rad = cfg.arm_stiffness_nm_rad
         self.range_rad = math.radians(cfg.arm_range_deg)
         self.neutral_rad = np.radians(np.asarray(cfg.arm_neutral_deg, dtype=float))
+        a = self.az_rad
+        self._rest_centres = self.hinge_body_m + self.lever_m * np.stack(
+            [np.cos(a), np.sin(a)], axis=1)
 
     def guard_centres_body_m(self, bend_rad: np.ndarray | None = None) -> np.ndarray:
         """(n, 2) guard centres for the given bends (zeros when None)."""
-        b = np.zeros(self.n_arms) if bend_rad is None else np.nan_to_num(bend_rad)
-        a = self.az_rad + b
-        return self.hinge_body_m + self.lever_m * np.stack([np.cos(a), np.sin(a)], axis=1)
+        if bend_rad is None:
+            return self._rest_centres.copy()
+        a = self.az_rad + np.nan_to_num(bend_rad)
+        out = np.empty((self.n_arms, 2))
+        out[:, 0] = np.cos(a)
+        out[:, 1] = np.sin(a)
+        return self.hinge_body_m + self.lever_m * out
 
     def arm_tangents_body(self, bend_rad: np.ndarray | None = None) -> np.ndarray:
         """(n, 2) unit tangents t_i (direction a positive moment pushes the guard)."""

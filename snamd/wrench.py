@@ -155,13 +155,13 @@ class OdometryResidual:
         self.g = cfg.gravity_m_s2
         self.fc_hz = cfg.accel_lowpass_hz
         self._prev: Odometry | None = None
+        self._axis_prev: np.ndarray | None = None
         self._f: np.ndarray | None = None
 
     def reset(self) -> None:
-        self._prev, self._f = None, None
+        self._prev, self._f, self._axis_prev = None, None, None
 
-    def _thrust_world(self, q_wb, a_z: float) -> np.ndarray:
-        axis = thrust_axis_world(q_wb)
+    def _thrust_from_axis(self, axis: np.ndarray, a_z: float) -> np.ndarray:
         tz = max(float(axis[2]), 0.2)
         return self.m * (self.g + a_z) * np.asarray(axis[:2]) / tz
 
@@ -175,9 +175,15 @@ class OdometryResidual:
             return None
         dt = odom.t_s - prev.t_s
         if dt > 0.5:                  # a gap: restart the difference, keep the filter
+            self._axis_prev = None
             return self._f
         a = (np.asarray(odom.vel_enu_m_s) - np.asarray(prev.vel_enu_m_s)) / dt
-        thrust = 0.5 * (self._thrust_world(odom.q_wb, a[2]) + self._thrust_world(prev.q_wb, a[2]))
+        axis_now, axis_prev = thrust_axis_world(odom.q_wb), self._axis_prev
+        if axis_prev is None:
+            axis_prev = thrust_axis_world(prev.q_wb)
+        self._axis_prev = axis_now
+        thrust = 0.5 * (self._thrust_from_axis(axis_now, a[2])
+                        + self._thrust_from_axis(axis_prev, a[2]))
         f = self.m * a[:2] - thrust
         if self._f is None:
             self._f = f
