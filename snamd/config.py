@@ -376,11 +376,6 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
     return typing.cast(dict[str, Any], d)
 
 
-def replace(cfg: Any, **changes: Any) -> Any:
-    """``dataclasses.replace`` re-exported so callers need not import dataclasses."""
-    return dataclasses.replace(cfg, **changes)
-
-
 def build_dataclass(cls: type, data: dict[str, Any] | None, prefix: str = "") -> Any:
     """Validate ``data`` into dataclass ``cls`` whose fields use :func:`num`/:func:`seq`/
     :func:`choice` (for other modules' configs, e.g. the simulator's). Errors name

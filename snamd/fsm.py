@@ -174,7 +174,6 @@ class SnamFsm:
         self._reset_traversal(0.0)
         self._pivot_w = np.zeros(2)
         self._pivot_rb = np.zeros(2)
-        self._pivot_yaw0 = 0.0
         self._pivot_guard = 0
         self._yaw_target = 0.0
         self._path_frame = (np.array([0.0, 1.0]), np.array([1.0, 0.0]))
@@ -193,7 +192,6 @@ class SnamFsm:
         self.first_contact_xy: np.ndarray | None = None
         self.travel_m = 0.0
         self.last_xy: np.ndarray | None = None
-        self.left_start = False
 
     # ------------------------------------------------------------------ helpers
     def _enter(self, state: State, t: float, events: list[str], why: str = "") -> None:
@@ -258,7 +256,7 @@ class SnamFsm:
         events.append(f"recover attempt {self.recover_attempts}: {why}")
         self._enter(State.RECOVER, t, events, why)
 
-    def _note_progress(self, pos: np.ndarray, yaw: float, dt: float) -> None:
+    def _note_progress(self, pos: np.ndarray, dt: float) -> None:
         """New ground covered in contact = progress (a coarse visited-cell set)."""
         res = self.ms.stuck_progress_m
         cell = (int(math.floor(pos[0] / res)), int(math.floor(pos[1] / res)))
@@ -362,7 +360,7 @@ class SnamFsm:
         # DONE: hold sp_xy / yaw_sp
 
         if self.state == State.TACTILE_TRAVERSAL and st == State.TACTILE_TRAVERSAL:
-            self._note_progress(pos, inp.yaw_rad, dt)
+            self._note_progress(pos, dt)
             if self.ms.recover_enabled and self.no_progress_s > self.ms.stuck_time_s:
                 self.no_progress_s = 0.0
                 self._start_recover(inp.t_s, pos, inp.yaw_rad, events,
@@ -648,7 +646,6 @@ class SnamFsm:
         press = to_edge / n * self.PIVOT_PRESS_M if n > 1e-6 else np.zeros(2)
         self._pivot_rb = rot0.T @ (pos + press - p)
         self._pivot_guard = guard
-        self._pivot_yaw0 = yaw0
         events.append(f"wall ended: pivot about ({p[0]:.3f}, {p[1]:.3f})")
         self._start_turning(inp.t_s, -1.0, events, "wall ended")
 

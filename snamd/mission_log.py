@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .types import State, StepOutput
+from .types import StepOutput
 
 TRAJECTORY_COLUMNS = (
     "t_s", "x_m", "y_m", "z_m", "yaw_rad", "state", "state_name",
@@ -101,5 +101,3 @@ def write_plot(path: Path, log: TrajectoryLog, map_points: np.ndarray, world=Non
     except ImportError:  # pragma: no cover
         return None
 
-
-STATE_NAMES = {int(s): s.name for s in State}

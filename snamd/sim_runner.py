@@ -12,7 +12,6 @@ angles are calibrated from the arm sensors (snamd.calibration), as on the real d
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -177,6 +176,3 @@ def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: 
         write_plot(out / "map.png", log, pts, world, title)
     return SimResult(out, metrics, end_reason, pts, events, log)
 
-
-def nan_to_none(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else x
