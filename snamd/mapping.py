@@ -20,7 +20,7 @@ One interface, two mappers. The core calls ``update`` every tick while mapping i
 from __future__ import annotations
 
 import math
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -45,6 +45,13 @@ def _to_world(pos: np.ndarray, yaw: float, pts_b: np.ndarray) -> np.ndarray:
     y = pos[1] + s * pts_b[:, 0] + c * pts_b[:, 1]
     z = pos[2] + (pts_b[:, 2] if pts_b.shape[1] > 2 else 0.0)
     return np.stack([x, y, np.broadcast_to(z, x.shape)], axis=1)
+
+
+class _Pt(NamedTuple):
+    """A confirmed contact sample and its slot: (face, 1 cm step along the face)."""
+
+    p: np.ndarray
+    key: tuple[int | None, int]
 
 
 class _LineAcc:
@@ -92,7 +99,7 @@ def _off_line_m(pts: np.ndarray, line: tuple[np.ndarray, np.ndarray]) -> np.ndar
     return np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0])
 
 
-def _straight_filter(pts: list[np.ndarray], face: _LineAcc) -> list[np.ndarray]:
+def _straight_filter(pts: list[_Pt], face: _LineAcc) -> list[_Pt]:
     """On a long straight face, drop points more than ``OFF_LINE_M`` off its line: what the
     sensors got wrong, not wall. A face is straight when its points' spread across the
     fitted line is under 3 % of their spread along it (a wall, not a curve)."""
@@ -101,8 +108,8 @@ def _straight_filter(pts: list[np.ndarray], face: _LineAcc) -> list[np.ndarray]:
     fit = face.fit()
     if fit is None or fit[1] > 0.03:
         return pts
-    off = _off_line_m(np.asarray(pts), fit[0])
-    return [p for p, o in zip(pts, off, strict=True) if o <= OFF_LINE_M]
+    off = _off_line_m(np.asarray([q.p for q in pts]), fit[0])
+    return [q for q, o in zip(pts, off, strict=True) if o <= OFF_LINE_M]
 
 
 OFF_LINE_M = 0.006
@@ -158,7 +165,8 @@ class ContactMapper:
         self._held_s: list[float] = []            # their positions along lambda
         self._head_open = False                   # this face's head waits for a cut too
         self._prev: tuple[tuple[np.ndarray, np.ndarray], np.ndarray, list] | None = None
-        self._acc: dict[tuple[int, int], list] = {}
+        self._acc: dict[tuple, list] = {}
+        self._slots: set[tuple] = set()
 
     def contact_points_body(self, f_body_n: np.ndarray, guard_f_body_n: np.ndarray | None,
                             bend_rad: np.ndarray | None,
@@ -233,12 +241,15 @@ class ContactMapper:
         corner is unresolved, its head) held; release the rest."""
         if not confirmed:
             return
+        grid = self.cfg.grid_m
         self._face_pts += confirmed
-        self._held += confirmed
-        self._held_s += [self._s(p) for p in confirmed]
         for p in confirmed:
+            sp = self._s(p)
+            q = _Pt(p, (self._face, int(math.floor(sp / grid))))
+            self._held.append(q)
+            self._held_s.append(sp)
             self._line.add(p)
-            acc = self._acc.setdefault(self._cell(p), [np.zeros(3), 0])
+            acc = self._acc.setdefault(q.key, [np.zeros(3), 0])
             acc[0] += p
             acc[1] += 1
         if self._prev is not None and self._line.span >= self.LINE_M:
@@ -278,7 +289,7 @@ class ContactMapper:
             out += old_tail
             return
         s_e_old = float(e @ old_lam)
-        out += [p for p in old_tail if float(p[:2] @ old_lam) <= s_e_old + self.EDGE_MARGIN_M]
+        out += [q for q in old_tail if float(q.p[:2] @ old_lam) <= s_e_old + self.EDGE_MARGIN_M]
         s_e_new = float(e @ self._lam_w)
         keep = [i for i, sp in enumerate(self._held_s) if sp >= s_e_new - self.EDGE_MARGIN_M]
         self._held = [self._held[i] for i in keep]
@@ -291,13 +302,13 @@ class ContactMapper:
 
     def flush(self) -> np.ndarray:
         """Release every held point (end of the mission)."""
-        out: list[np.ndarray] = []
+        out: list = []
+        pending = [p for lst in self._pending.values() for _, p in lst]
+        self._pending = {}
+        self._add_to_face(pending, out)
         if self._prev is not None:
             out += self._prev[2]
             self._prev = None
-        for lst in self._pending.values():
-            out += [p for _, p in lst]
-        self._pending = {}
         out += _straight_filter(self._held, self._line)
         self._held, self._held_s = [], []
         return self._dedup(out)
@@ -306,16 +317,27 @@ class ContactMapper:
         grid = self.cfg.grid_m
         return int(math.floor(p[0] / grid)), int(math.floor(p[1] / grid))
 
-    def _dedup(self, pts: list[np.ndarray]) -> np.ndarray:
-        """One point per grid cell: the mean of the confirmed samples that fell in it (a
-        guard passes a 1 cm cell in several ticks), so the map's noise is below a sample's."""
+    def _dedup(self, pts: list) -> np.ndarray:
+        """One point per 1 cm of face: the mean of the confirmed samples of that slot (a
+        guard passes it in several ticks, so the map's noise is below a sample's), and at
+        most one per world grid cell (faces met again, e.g. closing a loop, add nothing).
+
+        Slots run along the face, not on the world grid, so a wall lying on a grid line
+        is not split across the line into two half-biased rows of points."""
         out = []
-        for p in pts:
+        for x in pts:
+            if isinstance(x, _Pt):
+                if x.key in self._slots:
+                    continue
+                self._slots.add(x.key)
+                acc = self._acc.pop(x.key, None)
+                p = acc[0] / acc[1] if acc is not None and acc[1] else x.p
+            else:
+                p = x
             cell = self._cell(p)
             if cell not in self.cells:
                 self.cells.add(cell)
-                acc = self._acc.pop(cell, None)
-                out.append(acc[0] / acc[1] if acc is not None and acc[1] else p)
+                out.append(p)
         return np.asarray(out).reshape(-1, 3)
 
 

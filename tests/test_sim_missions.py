@@ -341,7 +341,6 @@ def test_box_dimension_within_1_percent(box, side):
         f"{b['map_dims_m'][side]:.4f} m for {b['true_dims_m'][side]:.3f} m")
 
 
-@pytest.mark.xfail(strict=True, reason="area accuracy 98.78 % (seed 0) vs target 99 %")
 def test_box_area_accuracy(box):
     assert _box(box)["area_accuracy"] >= BOX_AREA_ACCURACY_MIN
 
