@@ -101,7 +101,8 @@ class Core:
         guards = arm_f.in_contact if arm_f is not None and arm_f.n_ok == self.geom.n_arms \
             else None
         out = self.fsm.step(FsmInput(t_s, dt, pos[:2], yaw, yaw_rate_f, f_filt, guards,
-                                     None if arm_f is None else arm_f.bend_rad))
+                                     None if arm_f is None else arm_f.bend_rad,
+                                     None if guards is None else arm_f.guard_normal_body))
         events += out.events
 
         # mapping hysteresis (lab code: on above f_map, off when both components < f_map_stop)

@@ -116,6 +116,7 @@ class FsmInput:
     f_body_n: np.ndarray          # filtered, what the state machine reacts to
     guard_contact: np.ndarray | None = None   # per guard, from the arm springs (None: rigid)
     bend_rad: np.ndarray | None = None        # per arm, minus neutral (NaN: missing)
+    guard_normal_body: np.ndarray | None = None   # per guard, the side pushing it (arm model)
 
 
 @dataclass
@@ -684,8 +685,12 @@ class SnamFsm:
             self._blocked_s = self._blocked_s + dt if lagging else 0.0
             blocked = self._blocked_s >= 0.3
             self._press_s = self._press_s + dt if f_n > th.f_turn_contact_n else 0.0
-            lead = inp.guard_contact is not None and bool(
-                inp.guard_contact[self._leading_guard()])
+            # the leading guard pushed from the C_n side: the next face (pushed from ahead
+            # it is only touching an edge or a wall's end on the way round)
+            li = self._leading_guard()
+            lead = inp.guard_contact is not None and bool(inp.guard_contact[li]) and (
+                inp.guard_normal_body is None
+                or float(inp.guard_normal_body[li] @ AXES[self.cn]) < -0.5)
             if blocked or lead or self._press_s >= 0.3:
                 self._start_traversal(inp.t_s, self.cn, events,
                                       "next face: yaw blocked" if blocked else

@@ -60,14 +60,15 @@ class Drive:
         return rot_body_to_world(self.yaw)
 
     def step(self, f=(0.0, 0.0), yaw_rate: float = 0.0, gc=None, pos=None,
-             yaw: float | None = None, bend=None) -> FsmOutput:
+             yaw: float | None = None, bend=None, normals=None) -> FsmOutput:
         if pos is not None:
             self.pos = np.asarray(pos, float)
         if yaw is not None:
             self.yaw = float(yaw)
         self.out = self.fsm.step(FsmInput(
             self.t, DT, self.pos.copy(), self.yaw, yaw_rate, np.asarray(f, float),
-            None if gc is None else np.asarray(gc, bool), bend))
+            None if gc is None else np.asarray(gc, bool), bend,
+            None if normals is None else np.asarray(normals, float)))
         self.k += 1
         return self.out
 
@@ -545,6 +546,27 @@ def test_snamd_pivot_about_the_edge_with_the_trailing_guard():
         c_w = d.pos + d.rot @ c_b
         assert np.linalg.norm(c_w - edge) == pytest.approx(guard_to_edge, abs=1e-9)
     assert angle_diff(d.yaw, yaw_start) == pytest.approx(-149 * step, abs=1e-9)   # ~44 deg
+
+
+def test_snamd_pivot_goes_on_while_the_leading_guard_is_pushed_from_ahead():
+    """Round a thin wall's end the leading guard brushes the end itself on the way: pushed
+    from ahead (its normal along -lambda), that is no next face, and the turn goes on; the
+    same guard pushed from the C_n side ends it."""
+    d, edge, out = run_to_pivot(0.4)
+    d.track()
+    ahead = np.zeros((4, 2))
+    ahead[0] = -AXES["+Y"]                      # front-left pushed back along -lambda
+    for _ in range(400):
+        out = d.step(gc=(True, False, False, False), normals=ahead)
+        d.track()
+        assert out.state == State.TACTILE_TURNING
+        if d.fsm.turned_rad > math.radians(d.th.turn_min_deg) + 0.2:
+            break
+    side = np.zeros((4, 2))
+    side[0] = -AXES["+X"]                       # now pushed from the C_n side
+    out = d.step(gc=(True, False, False, False), normals=side)
+    assert out.state == State.TACTILE_TRAVERSAL
+    assert "next face: leading guard touches" in out.events[-1]
 
 
 def test_snamd_pivot_ends_when_the_leading_guard_touches_after_turn_min():

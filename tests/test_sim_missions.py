@@ -413,8 +413,6 @@ def test_corners_passed_in_contact(corners):
     assert len(passed) == 2 and all(passed.values()), passed
 
 
-@pytest.mark.xfail(strict=True, reason="seed 0 ends stuck_gave_up after the second panel end: "
-                   "coverage 91.4 % vs target 95 % (seeds 1-3: 96-100 %)")
 def test_corners_coverage(corners):
     assert _part(corners, "panels") >= CORNERS_COVERAGE_MIN
 
