@@ -40,12 +40,17 @@ The ``snamd`` profile keeps those states and adds:
   slides on with a light touch until the trailing guard leaves it too (contact lost), then
   Tactile Turning turns clockwise at psi_dot_c about the edge (the face line one guard
   radius from that guard's centre), the guard pressed on it, with velocity and yaw-rate
-  feed-forward; it ends when the next face touches the leading guard, stops the turn or
-  presses harder than f_psi0, after at least ``turn_min_deg``; past ``turn_max_deg`` ->
+  feed-forward; it ends when the next face touches the leading guard (pushed from the C_n
+  side: pushed from ahead it is only brushing an edge, e.g. a thin wall's end, on the way
+  round), stops the turn or presses harder than f_psi0, after at least ``turn_min_deg``;
+  past ``turn_max_deg`` ->
   Recover. snamd does not use the yaw-rate trigger: it does not wait for the spin;
-* Recover: no new ground covered for ``stuck_time_s`` of traversal -> back away from the
-  wall, slide ``recover_skip_m`` along the last good lambda past the trap, explore towards
-  the wall again. After ``recover_max_attempts`` failures in a row -> Done (stuck gave up);
+* Recover: no new ground covered for ``stuck_time_s`` of traversal, a turn that found no
+  face, or a guard caught in a gap narrower than the vehicle (the face ended under the
+  leading guard and something is right ahead of it) -> back away from the last face
+  followed a while, slide ``recover_skip_m`` along its lambda (for a gap only: past the
+  trap), explore towards the wall again (at most ``RECOVER_SEARCH_M`` beyond where it was).
+  After ``recover_max_attempts`` failures in a row -> Done (stuck gave up);
 * loop closure: back within ``loop_tolerance_m`` of the first contact position after at
   least ``loop_min_travel_m`` in contact -> Done (loop closed);
 * explicit end reasons (loop closed, max time, stuck gave up, fault, stopped).
@@ -571,10 +576,6 @@ class SnamFsm:
         back = math.sqrt(max(g.guard_radius_m**2 - depth**2, 0.0))
         s_edge = float(c_w @ lam_w) - back
         return s_edge * lam_w + face_n * cn_w
-
-    def _rim_point_body(self, guard: int) -> np.ndarray:
-        """Where guard ``guard`` touches an obstacle on the C_n side (body frame, at rest)."""
-        return self.geom.guard_centres_body_m()[guard] + self.geom.guard_radius_m * AXES[self.cn]
 
     def _aligned_yaw(self, inp: FsmInput, pos: np.ndarray, in_contact: bool) -> float:
         """snamd's traversal yaw: held, and turned only by the wall's measured direction.
