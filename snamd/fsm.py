@@ -444,9 +444,8 @@ class SnamFsm:
         th = self.th
         lam_axis = self.lam[1]
         new_cn = contact_normal_from_force(f, th.f_contact_n, lam_axis)
-        followed = self._face_start_xy is not None and \
-            np.linalg.norm(pos - self._face_start_xy) >= self.GOOD_FACE_M
-        if not self.thesis_turning and self._past_end and followed and new_cn == self.lam:
+        if (not self.thesis_turning and self._past_end and self._face_followed(pos)
+                and new_cn == self.lam):
             # the face ended under the leading guard and something is right ahead of it:
             # the guard has dropped into a gap narrower than the vehicle (the thesis'
             # drone stuck in a slot as wide as a guard). Hop over it.
@@ -477,9 +476,9 @@ class SnamFsm:
             # trailing guard's moment does not turn it) until the trailing guard leaves it
             # too, and pivots about the edge with that guard. Rigid: only the second step.
             gc = inp.guard_contact
-            trail = self._trailing_guard()
+            trail, lead = self._trailing_guard(), self._leading_guard()
             if gc is not None:
-                if gc[self._leading_guard()]:
+                if gc[lead]:
                     self._lead_touched, self._lead_lost_s = True, 0.0
                 elif self._lead_touched:
                     self._lead_lost_s += inp.dt_s
@@ -487,9 +486,8 @@ class SnamFsm:
                 # (the trailing guard's moment alone turns the vehicle), even while the
                 # leading guard still touches something (the edge, or the far side of a gap)
                 # (clockwise: the trailing guard's moment; only on a face followed a while)
-                followed = self._face_start_xy is not None and \
-                    np.linalg.norm(pos - self._face_start_xy) >= self.GOOD_FACE_M
-                twisted = (self._yaw_hold is not None and self._lead_touched and followed
+                twisted = (self._yaw_hold is not None and self._lead_touched
+                           and self._face_followed(pos)
                            and angle_diff(inp.yaw_rad, wrap_2pi(self._yaw_hold))
                            < -self.TWIST_RAD)
                 self._twist_s = self._twist_s + inp.dt_s if twisted else 0.0
@@ -499,11 +497,11 @@ class SnamFsm:
                 trail_touch = bool(gc[trail])
             else:
                 trail_touch = in_contact
-            lead_touch = gc is not None and bool(gc[self._leading_guard()])
+            lead_touch = gc is not None and bool(gc[lead])
             if trail_touch or lead_touch:
                 # the edge is where the last guard to touch (the trailing one, normally)
                 # leaves the face
-                self._edge_guard = trail if trail_touch else self._leading_guard()
+                self._edge_guard = trail if trail_touch else lead
                 self._edge_w = self._edge_from_guard(pos, rot, self._edge_guard, inp.bend_rad,
                                                      settled and not self._past_end)
             if settled and self.lost_s >= th.contact_lost_s:
@@ -514,8 +512,7 @@ class SnamFsm:
                 return
         if self._face_start_xy is None:
             self._face_start_xy = pos.copy()
-        elif (self._face_frame is not None and not self._past_end
-              and np.linalg.norm(pos - self._face_start_xy) >= self.GOOD_FACE_M):
+        elif self._face_frame is not None and not self._past_end and self._face_followed(pos):
             # a face followed this far is one to come back to after a recovery
             self.good_cn_world, self.good_lam_world = self._face_frame
         adv = self._lambda_advance(self.ctl.traverse_speed_m_s, inp.dt_s, pos, rot)
@@ -528,6 +525,11 @@ class SnamFsm:
             self._yaw_hold = None
         else:
             self.yaw_sp = self._aligned_yaw(inp, pos, in_contact)
+
+    def _face_followed(self, pos: np.ndarray) -> bool:
+        """The current face has been followed at least ``GOOD_FACE_M``."""
+        return self._face_start_xy is not None and \
+            float(np.linalg.norm(pos - self._face_start_xy)) >= self.GOOD_FACE_M
 
     def _reset_traversal(self, t: float) -> None:
         self.face_id = getattr(self, "face_id", -1) + 1

@@ -252,10 +252,10 @@ class ContactMapper:
             acc = self._acc.setdefault(q.key, [np.zeros(3), 0])
             acc[0] += p
             acc[1] += 1
-        if self._prev is not None and self._line.span >= self.LINE_M:
-            fit = self._line.fit()
-            if fit is not None and fit[1] <= 0.2:
-                self._cut_corner(fit[0], out)
+        if self._prev is not None:
+            line = self._face_line()
+            if line is not None:
+                self._cut_corner(line, out)
         if self._prev is None:
             edge = self._line.smax - self.TAIL_M
             if self._held_s and min(self._held_s) <= edge:
@@ -266,15 +266,22 @@ class ContactMapper:
                 self._held = [self._held[i] for i in keep]
                 self._held_s = [self._held_s[i] for i in keep]
 
+    def _face_line(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The current face's line once ``LINE_M`` of it is known and it is a line."""
+        if self._line.span < self.LINE_M:
+            return None
+        fit = self._line.fit()
+        return fit[0] if fit is not None and fit[1] <= 0.2 else None
+
     def _end_face(self, out: list[np.ndarray], confirmed: list[np.ndarray]) -> None:
         """The face ends: its held tail waits for the next face's line."""
         self._add_to_face(confirmed, out)
         if self._prev is not None:            # two corners in a row unresolved: let go
             out += self._prev[2]
             self._prev = None
-        fit = self._line.fit() if self._line.span >= self.LINE_M else None
-        if fit is not None and fit[1] <= 0.2 and self._held:
-            self._prev = (fit[0], self._lam_w, _straight_filter(self._held, self._line))
+        line = self._face_line()
+        if line is not None and self._held:
+            self._prev = (line, self._lam_w, _straight_filter(self._held, self._line))
         else:
             out += _straight_filter(self._held, self._line)
         self._held, self._held_s, self._face_pts = [], [], []
