@@ -61,6 +61,66 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    import logging
+
+    from .daemon import run_daemon
+    from .daemon_config import load_daemon_config
+
+    try:
+        fc = load_daemon_config(args.config, args.profile)
+    except ConfigError as e:
+        return _fail(str(e))
+    logging.basicConfig(level=getattr(logging, args.log_level.upper()),
+                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    return run_daemon(fc, mission_dir=args.mission_dir)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    try:
+        from sim_bridge.metrics import format_summary_table
+        from sim_bridge.worlds import WorldError, load_world
+    except ImportError as e:  # pragma: no cover - sim extra missing
+        return _fail(f"the demo needs the 'sim' extra ({e}); pip install 'snamd[sim,viz]'")
+    from .demo import default_out, run_demo
+
+    if not 0.5 <= args.speed <= 5.0:
+        return _fail(f"--speed: {args.speed:g} is out of range [0.5, 5] (MAVSDK's timers are "
+                     "wall-clock)")
+    if args.max_time is not None and not 1.0 <= args.max_time <= 86400.0:
+        return _fail(f"--max-time: {args.max_time:g} is out of range [1, 86400] seconds")
+    try:
+        load_world(args.world)
+        if args.config:
+            load_config_for_demo(args.config, args.profile)
+    except (ConfigError, WorldError) as e:
+        return _fail(str(e))
+    out = Path(args.out) if args.out else default_out(args.world)
+    if out.exists() and not out.is_dir():
+        return _fail(f"--out: {out} exists and is not a folder")
+    print(f"snamd demo: world {args.world}, speed {args.speed:g}x -> {out}/", flush=True)
+    print("  sim autopilot and daemon talk MAVLink over UDP loopback; progress follows",
+          flush=True)
+    try:
+        metrics = run_demo(args.world, out, speed=args.speed, profile=args.profile,
+                           config=args.config, seed=args.seed, max_time_s=args.max_time,
+                           quiet=args.quiet, sim_config=args.sim_config)
+    except (RuntimeError, OSError, ValueError) as e:
+        return _fail(f"demo failed: {e}", 1)
+    print(format_summary_table(metrics))
+    print(f"outputs in {out}/ (map.ply, map.png, trajectory.csv, metrics.json, "
+          f"recording.mcap, log.txt)")
+    return 0
+
+
+def load_config_for_demo(path: str, profile: str | None) -> None:
+    """Validate a user config before two processes are started on it."""
+    from .daemon_config import load_daemon_config
+
+    load_daemon_config(path, profile)
+
+
 class _Parser(argparse.ArgumentParser):
     """Bad arguments are one line (and exit 2), like every other snamd error."""
 
@@ -83,6 +143,29 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-time", type=float, default=None, help="mission time limit, s")
     s.add_argument("--quiet", action="store_true", help="no progress lines")
     s.set_defaults(func=cmd_sim)
+
+    r = sub.add_parser("run", help="the daemon: PX4 over MAVLink, the arms, the mission")
+    r.add_argument("--config", default=None,
+                   help="daemon YAML config (e.g. /etc/snamd/snamd.yaml); default: built-ins")
+    r.add_argument("--profile", choices=("snamd", "thesis"), default=None)
+    r.add_argument("--mission-dir", default=None,
+                   help="write the (single) mission here instead of STATE_DIRECTORY/missions")
+    r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    r.set_defaults(func=cmd_run)
+
+    d = sub.add_parser("demo", help="a whole simulated mission over MAVLink: sim autopilot "
+                                    "+ daemon as separate processes")
+    d.add_argument("--world", default="box", help="bundled world NAME or a world YAML PATH")
+    d.add_argument("--out", default=None, help="output folder (default out/demo-WORLD-TIME)")
+    d.add_argument("--speed", type=float, default=1.0,
+                   help="simulated seconds per wall second, 0.5-5 (default 1)")
+    d.add_argument("--profile", choices=("snamd", "thesis"), default=None)
+    d.add_argument("--config", default=None, help="daemon YAML config to start from")
+    d.add_argument("--sim-config", default=None, help="simulator YAML config")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--max-time", type=float, default=None, help="mission time limit, s")
+    d.add_argument("--quiet", action="store_true", help="no progress lines")
+    d.set_defaults(func=cmd_demo)
     return p
 
 

@@ -1,0 +1,729 @@
+"""The daemon: PX4 (MAVSDK) and the arm sensors in, the core at 50 Hz, setpoints and the map out.
+
+Wiring, timing, lifecycle and safety reactions only; every decision about the mission is
+the core's (snamd/core.py). Lifecycle:
+
+    connect (retry) -> READY=1 -> wait for a valid local position -> start the arm source
+      sim mode:   arm, take off to daemon.takeoff_alt_m, hover and calibrate the arms'
+                  neutral angles, stream setpoints, enter OFFBOARD itself
+      drone mode: never arms by itself; once the pilot has armed and is in the air, stream a
+                  hold-here setpoint so PX4 accepts the pilot's switch to OFFBOARD; the
+                  mission starts when the pilot switches
+    -> mission (core ticks at 50 Hz) -> end reason -> Hold or Land (daemon.end_action)
+
+Safety reactions, each logged once when it happens: setpoints clamped into the geofence
+and their jumps capped (snamd/safety.py); |roll| or |pitch| above daemon.max_tilt_deg ->
+Land; no valid odometry for daemon.odom_timeout_s (stale, or only NaN) -> Hold; the control
+loop stalled for daemon.loop_stall_s -> Hold, from a separate thread (snamd.mavlink_io.
+StallGuard: MAVSDK would otherwise keep re-sending the last setpoint to PX4); the pilot
+switching out of OFFBOARD -> snamd stops commanding at once and keeps the map; SIGTERM ->
+Hold, flush the map, exit 0.
+
+Timing: ticks are scheduled on the monotonic clock at ``t0 + k * period`` (no drift); each
+tick's lateness is measured and reported (loop jitter). Nothing on the loop blocks: MAVSDK
+calls go through its asyncio wrapper (an executor), the map, trajectory and log files are
+written by a writer thread, the recorder has its own, and the BNO055s are read by the arm
+source's worker.
+
+Time base: the core's t_s is seconds since the mission folder was opened, times
+``daemon.time_scale`` (1 on a real drone; the sim autopilot's ``--speed`` in simulation, so
+the core sees simulated seconds).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import datetime as _dt
+import logging
+import logging.handlers
+import math
+import os
+import queue
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .calibration import CalibrationError, neutral_from_samples
+from .config import config_to_dict
+from .core import Core
+from .daemon_config import DaemonFileConfig
+from .frames import wrap_2pi, yaw_from_quat
+from .map_writer import MapWriteError, PlyMapWriter
+from .mavlink_io import Landed, LinkError, MavlinkLink, Mode, StallGuard
+from .mission_log import TrajectoryLog, write_metrics, write_plot
+from .safety import OdometryWatch, SetpointGuard, tilt_exceeded
+from .types import ArmAngles, EndReason, Setpoint, State
+
+log = logging.getLogger("snamd.daemon")
+
+FAULT_INJECT_ENV = "SNAMD_FAULT_INJECT"   # "1": SIGUSR1 blocks the loop for 0.5 s (tests)
+
+
+class MissionFiles:
+    """The mission folder's writers, on a thread of their own (file I/O off the loop).
+
+    ``map.ply`` and ``trajectory.csv`` are streamed; a write error (disk full) is logged
+    once, the points stay in memory (``points``) and the flight goes on.
+    """
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        self.map = PlyMapWriter(folder / "map.ply", binary=False)
+        self.traj = TrajectoryLog(folder / "trajectory.csv")
+        self.points: list[np.ndarray] = []
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._map_error_logged = False
+        self._thread = threading.Thread(target=self._run, name="snamd-files", daemon=True)
+        self._thread.start()
+
+    def add_points(self, pts: np.ndarray) -> None:
+        if len(pts):
+            self.points.append(pts)
+            self._q.put(("pts", pts))
+
+    def add_row(self, *args) -> None:
+        self._q.put(("row", args))
+
+    def _run(self) -> None:
+        while True:
+            kind, item = self._q.get()
+            try:
+                if kind == "pts":
+                    self.map.add_points(item)
+                elif kind == "row":
+                    self.traj.add(*item)
+                elif kind == "close":
+                    break
+                self.map.maybe_flush()
+            except MapWriteError as e:
+                if not self._map_error_logged:
+                    self._map_error_logged = True
+                    log.error("map file: %s; the points stay in memory and the flight goes "
+                              "on", e)
+            except Exception as e:  # pragma: no cover - logged, the thread lives on
+                log.error("mission files: %s", e)
+        for closer in (self.map.close, self.traj.close):
+            try:
+                closer()
+            except Exception as e:
+                log.error("mission files: closing: %s", e)
+
+    def close(self) -> None:
+        if self._thread.is_alive():
+            self._q.put(("close", None))
+            self._thread.join(timeout=10.0)
+
+    def all_points(self) -> np.ndarray:
+        return np.vstack(self.points) if self.points else np.zeros((0, 3))
+
+
+class LoopStats:
+    """Lateness of each tick against its schedule (the loop's jitter), seconds."""
+
+    def __init__(self) -> None:
+        self.late_s: list[float] = []
+        self.overruns = 0
+
+    def add(self, late_s: float, period_s: float) -> None:
+        self.late_s.append(late_s)
+        if late_s > period_s:
+            self.overruns += 1
+
+    def summary(self) -> dict[str, Any]:
+        if not self.late_s:
+            return {"ticks": 0}
+        a = np.abs(np.asarray(self.late_s)) * 1e3
+        return {"ticks": len(a), "jitter_p50_ms": float(np.percentile(a, 50)),
+                "jitter_p99_ms": float(np.percentile(a, 99)), "jitter_max_ms": float(a.max()),
+                "overruns": self.overruns}
+
+
+def _mission_folder(fc: DaemonFileConfig) -> Path:
+    base = fc.daemon.state_dir or os.environ.get("STATE_DIRECTORY", "").split(":")[0] \
+        or "missions"
+    root = Path(base)
+    if fc.daemon.state_dir or os.environ.get("STATE_DIRECTORY"):
+        root = root / "missions"
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    p = root / stamp
+    n = 1
+    while p.exists():
+        n += 1
+        p = root / f"{stamp}-{n}"
+    return p
+
+
+class Daemon:
+    """One daemon process. ``run()`` returns the exit code."""
+
+    def __init__(self, fc: DaemonFileConfig, *, mission_dir: str | Path | None = None,
+                 notifier=None, link: MavlinkLink | None = None, arm_source=None,
+                 clock=time.monotonic):
+        self.fc = fc
+        self.d = fc.daemon
+        self.scale = self.d.time_scale
+        self.period_wall_s = 1.0 / fc.snam.control.control_rate_hz / self.scale
+        self.fixed_mission_dir = Path(mission_dir) if mission_dir else None
+        self.clock = clock
+        if notifier is None:
+            from .sdnotify import SdNotifier
+            notifier = SdNotifier()
+        self.notifier = notifier
+        from .sdnotify import LoopWatchdog
+        self.watchdog = LoopWatchdog(notifier, clock=clock)
+        self.link = link or MavlinkLink(self.d.connection, rate_hz=self.d.telemetry_rate_hz,
+                                        clock=clock)
+        self.arm_source = arm_source
+        self.stop_reason: str | None = None
+        self.stall_guard = StallGuard(self.d.loop_stall_s / self.scale, self._on_stall,
+                                      clock=clock)
+        self.stats = LoopStats()
+        self._stall_logged = False
+        self._block_next_s = 0.0
+        self.missions_flown = 0
+        self.last_mission_dir: Path | None = None
+        self._log_listener: logging.handlers.QueueListener | None = None
+        self._file_handler: logging.Handler | None = None
+
+    # ------------------------------------------------------------------ signals
+    def _install_signals(self) -> None:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
+        if os.environ.get(FAULT_INJECT_ENV) == "1":
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(signal.SIGUSR1, self._inject_block)
+
+    def request_stop(self, why: str = "stop requested") -> None:
+        if self.stop_reason is None:
+            log.warning("%s: holding, flushing the map and exiting", why)
+            self.stop_reason = why
+
+    def _inject_block(self) -> None:
+        log.warning("fault injection: the control loop will block for 0.5 s")
+        self._block_next_s = 0.5
+
+    def _on_stall(self, age_s: float) -> None:
+        # on the stall guard's thread: the asyncio loop is not running
+        log.error("control loop stalled %.2f s (limit %.2f s): leaving offboard (Hold)",
+                  age_s * self.scale, self.d.loop_stall_s)
+        ok = False
+        with contextlib.suppress(Exception):
+            off = self.link.offboard
+            if off is not None:
+                off._plugin.stop()      # stops MAVSDK's re-send and switches PX4 to Hold
+                ok = True
+        if not ok:
+            self.link.hold_blocking()
+
+    # ------------------------------------------------------------------ time
+    def _core_t(self, mono_s: float) -> float:
+        return (mono_s - self.t0) * self.scale
+
+    async def _ticks(self):
+        """Yield once per control period, scheduled on t0 + k*period (no drift)."""
+        start = self.clock()
+        k = 0
+        period = self.period_wall_s
+        while True:
+            k += 1
+            target = start + k * period
+            delay = target - self.clock()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            now = self.clock()
+            late = now - target
+            if late > 2 * period:
+                # a stall: resynchronise instead of firing a burst of catch-up ticks
+                k = int((now - start) / period)
+            self.stats.add(late, period)
+            if self._block_next_s:
+                b, self._block_next_s = self._block_next_s, 0.0
+                time.sleep(b)  # fault injection only (SNAMD_FAULT_INJECT=1, SIGUSR1)
+            self.stall_guard.tick()
+            self.watchdog.tick_advanced(now)
+            self.watchdog.maybe_ping(now)
+            yield now
+
+    # ------------------------------------------------------------------ logging
+    def _start_logging(self) -> None:
+        """Route every snamd log record through a queue: the handlers' file and terminal
+        writes happen on the listener's thread, not on the control loop."""
+        root = logging.getLogger("snamd")
+        handlers = [h for h in root.handlers if not isinstance(h, logging.handlers.QueueHandler)]
+        if not handlers:
+            h = logging.StreamHandler()
+            h.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(name)s: %(message)s"))
+            handlers = [h]
+        for h in handlers:
+            root.removeHandler(h)
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._fanout = _Fanout(handlers)
+        root.addHandler(logging.handlers.QueueHandler(self._q))
+        if root.level == logging.NOTSET:
+            root.setLevel(logging.INFO)
+        root.propagate = False
+        self._log_listener = logging.handlers.QueueListener(self._q, self._fanout,
+                                                            respect_handler_level=False)
+        self._log_listener.start()
+
+    def _stop_logging(self) -> None:
+        if self._log_listener is not None:
+            self._log_listener.stop()
+            root = logging.getLogger("snamd")
+            for h in list(root.handlers):
+                if isinstance(h, logging.handlers.QueueHandler):
+                    root.removeHandler(h)
+            for h in self._fanout.handlers:
+                if h is not self._file_handler:
+                    root.addHandler(h)
+            root.propagate = True
+
+    def _mission_log(self, folder: Path | None) -> None:
+        if self._file_handler is not None:
+            self._fanout.handlers.remove(self._file_handler)
+            self._file_handler.close()
+            self._file_handler = None
+        if folder is not None:
+            fh = logging.FileHandler(folder / "log.txt")
+            fh.setFormatter(logging.Formatter(
+                "%(asctime)s %(levelname)-7s %(name)s: %(message)s"))
+            self._file_handler = fh
+            self._fanout.handlers.append(fh)
+
+    # ------------------------------------------------------------------ main
+    async def run(self) -> int:
+        self._start_logging()
+        self._install_signals()
+        try:
+            return await self._run()
+        finally:
+            self.stall_guard.stop()
+            if self.arm_source is not None:
+                with contextlib.suppress(Exception):
+                    self.arm_source.close()
+            with contextlib.suppress(Exception):
+                await self.link.close()
+            self.notifier.stopping()
+            self._mission_log(None)
+            self._stop_logging()
+
+    async def _run(self) -> int:
+        d = self.d
+        log.info("snamd daemon: mode %s, link %s, profile %s", d.mode, d.connection,
+                 self.fc.snam.profile)
+        self.notifier.status(f"connecting to {d.connection}")
+        while self.stop_reason is None:
+            try:
+                await self.link.connect(d.connect_timeout_s)
+                break
+            except LinkError as e:
+                log.error("%s; retrying", e)
+                await self._sleep_unless_stopped(2.0)
+        if self.stop_reason is not None:
+            return 0
+        await self.link.start_telemetry()
+        self.notifier.ready(f"link up ({d.connection})")
+        self.notifier.status("waiting for a local position")
+        try:
+            await self._wait(lambda: self._local_position_ok(), d.local_position_timeout_s,
+                             "a valid local position")
+        except LinkError as e:
+            log.error("%s", e)
+            return 1 if d.mode == "sim" else 0
+        if self.stop_reason is not None:
+            return 0
+        self._start_arm_source()
+        self.stall_guard.start()
+        limit = 1 if d.mode == "sim" else d.missions
+        while self.stop_reason is None and (limit == 0 or self.missions_flown < limit):
+            try:
+                started = await (self._sim_start() if d.mode == "sim" else self._drone_start())
+            except LinkError as e:
+                log.error("%s", e)
+                return 1
+            if not started:
+                break
+            await self._mission()
+            self.missions_flown += 1
+        return 0
+
+    def _local_position_ok(self) -> bool:
+        p = self.link.tel.pos_ned_m
+        return p is not None and all(math.isfinite(v) for v in p) and \
+            self.link.odometry_age_s() < 0.5 and self.link.tel.n_pos >= 10
+
+    async def _sleep_unless_stopped(self, s: float) -> None:
+        t_end = self.clock() + s
+        while self.stop_reason is None and self.clock() < t_end:
+            await asyncio.sleep(min(0.05, max(0.0, t_end - self.clock())))
+
+    async def _wait(self, cond, timeout_s: float, what: str) -> bool:
+        """Wait (pinging the watchdog) until ``cond()``; False if stopped; LinkError on
+        timeout."""
+        t_end = self.clock() + timeout_s
+        while self.stop_reason is None:
+            if cond():
+                return True
+            if self.clock() > t_end:
+                raise LinkError(f"timed out after {timeout_s:g} s waiting for {what}")
+            await asyncio.sleep(0.02)
+            now = self.clock()
+            self.watchdog.tick_advanced(now)
+            self.watchdog.maybe_ping(now)
+        return False
+
+    def _start_arm_source(self) -> None:
+        if self.arm_source is None:
+            from .imu_arms import make_arm_source
+            try:
+                self.arm_source = make_arm_source(self.fc.arms)
+            except Exception as e:
+                log.error("arm sensors: %s; flying as a rigid drone (odometry-only wrench)", e)
+                self.arm_source = None
+        if self.arm_source is not None:
+            try:
+                self.arm_source.start()
+                log.info("arm sensors: %s source started", self.fc.arms.source)
+            except Exception as e:
+                log.error("arm sensors: %s; flying as a rigid drone (odometry-only wrench)", e)
+                self.arm_source = None
+
+    def _arms(self, q_wb, mono_now: float) -> ArmAngles | None:
+        src = self.arm_source
+        if src is None:
+            return None
+        a = src.latest(q_wb, mono_now)
+        for ev in src.drain_events():
+            log.warning("arm sensors: %s", ev)
+            self._event("arms", ev)
+        if a is None:
+            return None
+        return ArmAngles(self._core_t(a.t_s), a.angle_rad)
+
+    # ------------------------------------------------------------------ starts
+    def _hold_here_setpoint(self) -> Setpoint | None:
+        o = self.link.odometry(0.0)
+        if o is None or not o.is_finite():
+            return None
+        return Setpoint(o.pos_enu_m, wrap_2pi(yaw_from_quat(o.q_wb)))
+
+    async def _sim_start(self) -> bool:
+        """Simulation: arm, take off, hover still (arm calibration), enter OFFBOARD."""
+        d = self.d
+        link = self.link
+        await self._wait(lambda: link.tel.landed in (Landed.ON_GROUND, Landed.UNKNOWN) and
+                         not link.tel.armed, 30.0, "the vehicle on the ground, disarmed")
+        link.take_ground_z()
+        log.info("sim mode: arming and taking off to %.2f m", d.takeoff_alt_m)
+        self.notifier.status("taking off")
+        await link.arm()
+        await link.takeoff(d.takeoff_alt_m)
+
+        def up() -> bool:
+            o = link.odometry(0.0)
+            return o is not None and o.is_finite() and \
+                o.pos_enu_m[2] > d.takeoff_alt_m - 0.05 and link.tel.mode != Mode.TAKEOFF
+        if not await self._wait(up, 60.0 / self.scale, "the take-off height"):
+            return False
+        # hover still: the arms' neutral angles (as the lock-step sim does)
+        self.neutral_deg: tuple[float, ...] | None = None
+        if self.arm_source is not None and d.hover_calibration_s > 0:
+            samples = []
+            self.t0 = self.clock()
+            t_end = self.clock() + d.hover_calibration_s / self.scale
+            async for now in self._ticks():
+                o = link.odometry(0.0)
+                a = self._arms(o.q_wb if o else None, now)
+                if a is not None:
+                    samples.append(a.angle_rad)
+                if now >= t_end or self.stop_reason:
+                    break
+            try:
+                self.neutral_deg = neutral_from_samples(samples,
+                                                        min_samples=min(20, len(samples)))
+                log.info("arm neutral angles (hover): %s deg",
+                         ", ".join(f"{v:.2f}" for v in self.neutral_deg))
+            except CalibrationError as e:
+                log.error("hover calibration refused (%s); using vehicle.arm_neutral_deg", e)
+        sp = self._hold_here_setpoint()
+        if sp is None:
+            raise LinkError("no valid odometry to start offboard from")
+        # PX4 enters OFFBOARD only after a setpoint stream of > 2 Hz for > 1 s
+        self._pre_setpoint = sp
+        t_end = self.clock() + 1.2 / self.scale
+        self.t0 = self.clock()
+        async for now in self._ticks():
+            await link.set_setpoint(sp)
+            if now >= t_end or self.stop_reason:
+                break
+        if self.stop_reason:
+            return False
+        await link.start_offboard()
+        return await self._wait(lambda: link.tel.mode == Mode.OFFBOARD, 5.0,
+                                "PX4 to report OFFBOARD")
+
+    async def _drone_start(self) -> bool:
+        """Real drone: wait for the pilot. Streams a hold-here setpoint once airborne so PX4
+        accepts the switch to OFFBOARD; never arms or switches modes itself."""
+        link = self.link
+        self.neutral_deg = None
+        self.notifier.status("waiting for the pilot to switch to OFFBOARD")
+        log.info("drone mode: waiting for the pilot (armed, in the air, OFFBOARD)")
+        waiting_logged = False
+        self.t0 = self.clock()
+        async for _now in self._ticks():
+            if self.stop_reason:
+                return False
+            tel = link.tel
+            airborne = tel.armed and tel.landed == Landed.IN_AIR
+            if airborne and tel.mode != Mode.OFFBOARD:
+                sp = self._hold_here_setpoint()
+                if sp is not None:
+                    await link.set_setpoint(sp)
+                    if not waiting_logged:
+                        log.info("in the air: streaming hold-here setpoints; switch to "
+                                 "OFFBOARD to start the mission")
+                        waiting_logged = True
+            if airborne and tel.mode == Mode.OFFBOARD:
+                if link.ground_z_ned_m is None:
+                    log.warning("ground z unknown (snamd started after arming): heights are "
+                                "relative to z = 0 of PX4's local frame")
+                return True
+        return False
+
+    # ------------------------------------------------------------------ mission
+    def _event(self, kind: str, text: str) -> None:
+        rec = getattr(self, "recorder", None)
+        if rec is not None:
+            with contextlib.suppress(Exception):
+                rec.record_event(self._core_t(self.clock()), kind, text)
+
+    async def _mission(self) -> None:
+        d = self.d
+        link = self.link
+        folder = self.fixed_mission_dir or _mission_folder(self.fc)
+        folder.mkdir(parents=True, exist_ok=True)
+        self.last_mission_dir = folder
+        self._mission_log(folder)
+        cfg = self.fc.snam
+        if getattr(self, "neutral_deg", None) is not None:
+            cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(
+                cfg.vehicle, arm_neutral_deg=self.neutral_deg))
+        if self.arm_source is None and cfg.vehicle.has_arm_sensors:
+            cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(
+                cfg.vehicle, has_arm_sensors=False))
+        core = Core(cfg)
+        files = MissionFiles(folder)
+        self.recorder = None
+        if d.record:
+            try:
+                from .recorder import FlightRecorder
+                self.recorder = FlightRecorder(
+                    folder / "recording.mcap", cfg, source="daemon" if d.mode == "drone"
+                    else "sim-daemon", meta={"connection": d.connection, "mode": d.mode,
+                                             "time_scale": self.scale},
+                    max_bytes=int(d.record_max_mb * 2**20))
+            except Exception as e:
+                log.error("flight recorder unavailable: %s; flying without a recording", e)
+        guard = SetpointGuard(d.geofence_min_enu_m, d.geofence_max_enu_m,
+                              d.max_setpoint_step_m)
+        watch = OdometryWatch(d.odom_timeout_s)
+        max_tilt = math.radians(d.max_tilt_deg)
+        pre = getattr(self, "_pre_setpoint", None)
+        if pre is not None:
+            guard.reset(pre.pos_enu_m)
+        log.info("mission started -> %s", folder)
+        self.notifier.status(f"mission running -> {folder}")
+        self.stall_guard.arm(True)
+        events: list[tuple[float, str]] = []
+        logged: set[str] = set()
+        end_reason: EndReason | None = None
+        end_why = ""
+        action = "none"           # what the vehicle is told at the end
+        first_traversal_t = None
+        next_progress = 0.0
+        self.t0 = self.clock()
+        t = 0.0
+        try:
+            async for now in self._ticks():
+                t = self._core_t(now)
+                tel = link.tel
+                # -- the pilot or a failsafe took the vehicle out of OFFBOARD
+                if tel.mode != Mode.OFFBOARD:
+                    if self.stall_guard.fired:
+                        end_reason, end_why = EndReason.FAULT, "control loop stalled: left " \
+                            "offboard (Hold)"
+                    else:
+                        end_reason, end_why = EndReason.STOPPED, \
+                            f"flight mode changed to {tel.mode.value}: snamd stopped " \
+                            "commanding; the map is kept"
+                    action = "none"
+                    break
+                if self.stop_reason:
+                    end_reason, end_why, action = EndReason.STOPPED, self.stop_reason, "hold"
+                    break
+                odom = link.odometry(self._core_t(min(tel.t_pos_s, now)))
+                age = link.odometry_age_s() * self.scale
+                why = watch.update(t, odom, age)
+                if why is not None:
+                    end_reason, action = EndReason.FAULT, "hold"
+                    end_why = f"odometry {why} for more than {d.odom_timeout_s:g} s: Hold"
+                    break
+                if odom is not None and odom.is_finite():
+                    bad, roll, pitch = tilt_exceeded(odom.q_wb, max_tilt)
+                    if bad:
+                        end_reason, action = EndReason.FAULT, "land"
+                        end_why = (f"tilt roll {math.degrees(roll):.1f} deg / pitch "
+                                   f"{math.degrees(pitch):.1f} deg beyond "
+                                   f"{d.max_tilt_deg:g} deg: Land")
+                        break
+                if odom is None:
+                    continue
+                arms = self._arms(odom.q_wb if odom.is_finite() else None, now)
+                res = core.step(t, odom, arms, armed=tel.armed)
+                if self.recorder is not None:
+                    self.recorder.record_step(t, odom, arms, tel.armed, res)
+                for e in res.events:
+                    events.append((t, e))
+                    log.info("t=%.2f %s", t, e)
+                if first_traversal_t is None and res.state == State.TACTILE_TRAVERSAL:
+                    first_traversal_t = t
+                files.add_points(res.new_map_points)
+                if res.setpoint is not None:
+                    v = guard.apply(res.setpoint)
+                    for flag, msg in ((v.fenced, "setpoint clamped into the geofence"),
+                                      (v.step_capped, "setpoint jump capped at "
+                                       f"{d.max_setpoint_step_m:g} m")):
+                        if flag and msg not in logged:
+                            logged.add(msg)
+                            log.warning("t=%.2f %s (logged once)", t, msg)
+                            self._event("safety", msg)
+                    await link.set_setpoint(v.setpoint)
+                files.add_row(t, odom.pos_enu_m, yaw_from_quat(odom.q_wb), res, None)
+                if d.progress_every_s and t >= next_progress:
+                    log.info("progress t=%6.1f s  %-18s map points %d", t, res.state.name,
+                             core.points_total)
+                    next_progress += d.progress_every_s
+                if res.end_reason is not None:
+                    end_reason = res.end_reason
+                    end_why = f"mission ended: {end_reason.value}"
+                    action = d.end_action
+                    break
+        finally:
+            self.stall_guard.arm(False)
+            if end_reason is None:     # an exception: hold the vehicle first
+                end_reason, end_why, action = EndReason.FAULT, "internal error", "hold"
+            if end_reason in (EndReason.STOPPED, EndReason.FAULT):
+                for e in core.stop(t, end_reason):
+                    events.append((t, e))
+                if self.recorder is not None:
+                    self.recorder.record_stop(t, end_reason)
+            pts = core.flush_map()
+            if self.recorder is not None:
+                self.recorder.record_flush(t, pts)
+            files.add_points(pts)
+            level = logging.INFO if end_reason not in (EndReason.FAULT,) else logging.ERROR
+            log.log(level, "t=%.2f %s", t, end_why)
+            self._event("end", end_why)
+            if action == "hold" or action == "land" and not await link.land():
+                await self._hold()
+            files.close()
+            if self.recorder is not None:
+                self.recorder.close()
+            self._write_metrics(folder, core, files, cfg, end_reason, end_why, t, events,
+                                first_traversal_t, action)
+            title = f"snamd {self.d.mode} - profile {cfg.profile} - {end_reason.value}"
+            await self._off_loop(write_plot, folder / "map.png", files.traj,
+                                 files.all_points(), None, title)
+            log.info("mission folder: %s", folder)
+            self._mission_log(None)
+
+    async def _off_loop(self, fn, *args):
+        """Run ``fn`` on a worker thread while the loop keeps the systemd watchdog fed."""
+        fut = asyncio.get_running_loop().run_in_executor(None, fn, *args)
+        while not fut.done():
+            await asyncio.wait({fut}, timeout=0.2)
+            now = self.clock()
+            self.watchdog.tick_advanced(now)
+            self.watchdog.maybe_ping(now)
+        try:
+            return fut.result()
+        except Exception as e:
+            log.error("%s: %s", getattr(fn, "__name__", fn), e)
+            return None
+
+    async def _hold(self) -> None:
+        try:
+            await self.link.offboard.stop()   # stops MAVSDK's re-send; PX4 -> Hold
+        except Exception as e:
+            log.warning("offboard stop: %s; commanding Hold", e)
+            await self.link.hold()
+
+    def _write_metrics(self, folder: Path, core: Core, files: MissionFiles, cfg, end_reason,
+                       end_why: str, t: float, events, first_traversal_t, action) -> None:
+        pts = files.all_points()
+        map_path = folder / "map.ply"
+        map_bytes = map_path.stat().st_size if map_path.exists() else 0
+        extent = None
+        if len(pts):
+            lo, hi = pts[:, :2].min(axis=0), pts[:, :2].max(axis=0)
+            extent = {"x_min_m": float(lo[0]), "x_max_m": float(hi[0]),
+                      "y_min_m": float(lo[1]), "y_max_m": float(hi[1]),
+                      "width_x_m": float(hi[0] - lo[0]), "depth_y_m": float(hi[1] - lo[1])}
+        m: dict[str, Any] = {
+            "source": "daemon",
+            "mode": self.d.mode,
+            "profile": cfg.profile,
+            "end_reason": end_reason.value if end_reason else None,
+            "end": end_why,
+            "end_action": action,
+            "loop_closed": end_reason == EndReason.LOOP_CLOSED,
+            "flight_time_s": t,
+            "map_points": int(len(pts)),
+            "map_bytes": map_bytes,
+            "map_bytes_per_s": map_bytes / t if t > 0 else None,
+            "map_extent": extent,
+            "first_traversal_s": first_traversal_t,
+            "loop": self.stats.summary(),
+            "recoveries": sum(1 for _, e in events if e.startswith("recover attempt")),
+            "events": [f"{tt:.2f} {e}" for tt, e in events][:500],
+            "arm_neutral_deg": list(cfg.vehicle.arm_neutral_deg),
+            "arm_sensors": self.fc.arms.source if self.arm_source is not None else "none",
+            "time_scale": self.scale,
+            "config": config_to_dict(cfg),
+        }
+        if self.recorder is not None:
+            with contextlib.suppress(Exception):
+                m["recording"] = dict(self.recorder.stats)
+        try:
+            write_metrics(folder / "metrics.json", m)
+        except OSError as e:
+            log.error("metrics.json: %s", e)
+
+
+class _Fanout(logging.Handler):
+    """The queue listener's one handler: hands each record to a mutable list of handlers
+    (so the mission's log file can be added and removed while the listener runs)."""
+
+    def __init__(self, handlers: list[logging.Handler]):
+        super().__init__()
+        self.handlers = list(handlers)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        for h in list(self.handlers):
+            if record.levelno >= h.level:
+                h.handle(record)
+
+
+def run_daemon(fc: DaemonFileConfig, mission_dir: str | Path | None = None) -> int:
+    """Entry point of ``snamd run``."""
+    return asyncio.run(Daemon(fc, mission_dir=mission_dir).run())
+

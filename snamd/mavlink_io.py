@@ -1,0 +1,463 @@
+"""MAVLink I/O with PX4 through MAVSDK-Python 4 (the in-process C++ library; no gRPC server).
+
+The one place where PX4's frames meet the core's:
+
+* PX4 local frame NED (x north, y east, z down), body FRD; the core's world ENU
+  (x east, y north, z up), body FLU. ``x_enu = y_ned``, ``y_enu = x_ned``, ``z_enu = -z_ned``;
+  yaw_enu = pi/2 - yaw_ned; a body z rate flips sign (FRD z is down).
+* Heights: PX4's EKF local origin is not at the ground (SITL v1.15 read z = 1.97, 1.35 and
+  -0.06 m on the ground over three boots), so the core's z is the height above the z the
+  vehicle had on the ground when it armed (``ground_z_ned_m``), and setpoints' z go back
+  through the same offset.
+
+What MAVSDK does by itself and what that means for us (measured or from its sources):
+
+* ``offboard.start()`` fails with NO_SETPOINT_SET unless a setpoint was set first; a
+  ``set_*`` call starts MAVSDK's own 20 Hz re-send of that setpoint (so PX4 sees a stream
+  before a pilot's switch to OFFBOARD).
+* MAVSDK keeps re-sending the LAST setpoint at 20 Hz on its own thread. If snamd's loop
+  hangs, PX4's offboard-loss failsafe therefore never fires: :class:`StallGuard` is a thread
+  that commands Hold when the control loop stops advancing.
+* Setpoints go out as SET_POSITION_TARGET_LOCAL_NED with position, velocity and
+  acceleration (``set_position_velocity_acceleration_ned``): the contact force rides on the
+  acceleration feed-forward, as the core's Setpoint documents. MAVSDK's offboard API has no
+  yaw rate beside a yaw, so the core's yaw-rate feed-forward is not sent (PX4 then runs its
+  yaw loop on the yaw setpoint alone).
+* Flight modes are compared as enum members: on Python 3.11 ``str(FlightMode.OFFBOARD)``
+  is "7".
+* ``health_all_ok`` needs GPS; indoors (motion capture) we wait for
+  ``health.is_local_position_ok`` instead.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import enum
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .frames import quat_ned_frd_to_enu_flu, wrap_2pi, yaw_enu_to_ned
+from .types import Odometry, Setpoint
+
+log = logging.getLogger("snamd.mavlink")
+
+DEFAULT_URL = "udpin://0.0.0.0:14540"
+
+
+class LinkError(RuntimeError):
+    """The link to the autopilot failed; ``str()`` is one line."""
+
+
+class Mode(enum.Enum):
+    """PX4 flight modes as snamd names them (mapped from MAVSDK's enum by member)."""
+
+    UNKNOWN = "unknown"
+    READY = "ready"
+    TAKEOFF = "takeoff"
+    HOLD = "hold"
+    MISSION = "mission"
+    RTL = "rtl"
+    LAND = "land"
+    OFFBOARD = "offboard"
+    MANUAL = "manual"
+    ALTCTL = "altctl"
+    POSCTL = "posctl"
+    ACRO = "acro"
+    STABILIZED = "stabilized"
+    OTHER = "other"
+
+
+class Landed(enum.Enum):
+    UNKNOWN = "unknown"
+    ON_GROUND = "on_ground"
+    IN_AIR = "in_air"
+    TAKING_OFF = "taking_off"
+    LANDING = "landing"
+
+
+def mode_from_mavsdk(fm) -> Mode:
+    """MAVSDK FlightMode member -> Mode (by member name, never by ``str()``)."""
+    name = getattr(fm, "name", None)
+    table = {"RETURN_TO_LAUNCH": Mode.RTL, "FOLLOW_ME": Mode.OTHER, "RATTITUDE": Mode.OTHER}
+    if name in table:
+        return table[name]
+    try:
+        return Mode[name] if name else Mode.UNKNOWN
+    except KeyError:
+        return Mode.OTHER
+
+
+def landed_from_mavsdk(ls) -> Landed:
+    try:
+        return Landed[getattr(ls, "name", "UNKNOWN")]
+    except KeyError:
+        return Landed.UNKNOWN
+
+
+# ---------------------------------------------------------------- frames (pure, tested)
+
+def odometry_from_px4(t_s: float, pos_ned_m, vel_ned_m_s, q_ned_frd, rates_frd_rad_s,
+                      ground_z_ned_m: float) -> Odometry:
+    """PX4 local position/velocity (NED), attitude (NED->FRD) and body rates (FRD) ->
+    the core's Odometry (ENU/FLU, z = height above the on-ground z at arming)."""
+    n, e, d = (float(v) for v in pos_ned_m)
+    vn, ve, vd = (float(v) for v in vel_ned_m_s)
+    q = quat_ned_frd_to_enu_flu(np.asarray(q_ned_frd, float))
+    return Odometry(t_s, (e, n, -(d - ground_z_ned_m)), (ve, vn, -vd),
+                    (float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+                    -float(rates_frd_rad_s[2]))
+
+
+@dataclass(frozen=True)
+class Px4Setpoint:
+    """One SET_POSITION_TARGET_LOCAL_NED: NED metres, yaw in degrees as MAVSDK takes it."""
+
+    pos_ned_m: tuple[float, float, float]
+    yaw_ned_deg: float
+    vel_ned_m_s: tuple[float, float, float]
+    acc_ned_m_s2: tuple[float, float, float]
+
+
+def setpoint_to_px4(sp: Setpoint, ground_z_ned_m: float) -> Px4Setpoint:
+    """The core's ENU setpoint (z = height above ground) -> PX4 local NED."""
+    x, y, z = sp.pos_enu_m
+    vx, vy, vz = sp.vel_ff_enu_m_s
+    ax, ay, az = sp.acc_ff_enu_m_s2
+    yaw_ned = math.degrees(wrap_2pi(yaw_enu_to_ned(sp.yaw_rad)))
+    if yaw_ned > 180.0:
+        yaw_ned -= 360.0
+    return Px4Setpoint((float(y), float(x), float(ground_z_ned_m - z)), yaw_ned,
+                       (float(vy), float(vx), float(-vz)), (float(ay), float(ax), float(-az)))
+
+
+# ---------------------------------------------------------------- telemetry snapshot
+
+@dataclass
+class Telemetry:
+    """The newest of each stream, with the monotonic time it arrived."""
+
+    pos_ned_m: tuple[float, float, float] | None = None
+    vel_ned_m_s: tuple[float, float, float] | None = None
+    t_pos_s: float = -math.inf
+    q_ned_frd: tuple[float, float, float, float] | None = None
+    t_att_s: float = -math.inf
+    rates_frd_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    armed: bool = False
+    mode: Mode = Mode.UNKNOWN
+    landed: Landed = Landed.UNKNOWN
+    local_position_ok: bool = False
+    n_pos: int = 0
+    n_att: int = 0
+
+
+ModeListener = Callable[[Mode, Mode], None]
+
+
+class MavlinkLink:
+    """PX4 over MAVSDK: telemetry in (>= 50 Hz), offboard setpoints and actions out.
+
+    Every call that talks to MAVSDK is awaited through MAVSDK's asyncio wrapper, which runs
+    the C call in an executor, so nothing here blocks the event loop.
+    """
+
+    def __init__(self, url: str = DEFAULT_URL, *, rate_hz: float = 50.0,
+                 clock: Callable[[], float] = time.monotonic):
+        self.url = url
+        self.rate_hz = rate_hz
+        self.clock = clock
+        self.tel = Telemetry()
+        self.ground_z_ned_m: float | None = None
+        self._mavsdk = None
+        self._system = None
+        self.telemetry = None
+        self.offboard = None
+        self.action = None
+        self._tasks: list[asyncio.Task] = []
+        self._mode_listeners: list[ModeListener] = []
+        self._bad_samples = 0
+        self._closed = False
+
+    # ---- connection
+    async def connect(self, timeout_s: float = 30.0) -> None:
+        """Open the connection URL and wait for the first autopilot; LinkError on failure."""
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        self._mavsdk = Mavsdk(cfg)
+        try:
+            await self._mavsdk.add_any_connection(self.url)
+        except Exception as e:  # MavsdkConnectionError and friends: one line up
+            raise LinkError(f"cannot open MAVLink connection {self.url!r}: {e}") from None
+        system = await self._mavsdk.first_autopilot(timeout_s)
+        if system is None:
+            raise LinkError(f"no autopilot heard on {self.url} within {timeout_s:g} s")
+        self._system = system
+        self.telemetry = TelemetryAsync(system)
+        self.offboard = OffboardAsync(system)
+        self.action = ActionAsync(system)
+        log.info("autopilot found on %s", self.url)
+
+    async def start_telemetry(self) -> None:
+        """Ask for the streams at ``rate_hz`` and follow them in background tasks."""
+        t = self.telemetry
+        for name in ("set_rate_position_velocity_ned", "set_rate_attitude_quaternion"):
+            try:
+                await getattr(t, name)(self.rate_hz)
+            except Exception as e:  # PX4 may refuse a rate; the default rate may still do
+                log.warning("telemetry: %s(%g) refused: %s", name, self.rate_hz, e)
+        loop = asyncio.get_running_loop()
+        self._tasks = [loop.create_task(self._follow(gen, fn), name=f"tel-{fn.__name__}")
+                       for gen, fn in (
+                           (t.subscribe_position_velocity_ned, self._on_posvel),
+                           (t.subscribe_attitude_quaternion, self._on_att),
+                           (t.subscribe_attitude_angular_velocity_body, self._on_rates),
+                           (t.subscribe_armed, self._on_armed),
+                           (t.subscribe_flight_mode, self._on_mode),
+                           (t.subscribe_landed_state, self._on_landed),
+                           (t.subscribe_health, self._on_health))]
+
+    async def _follow(self, subscribe, handler) -> None:
+        try:
+            async for item in subscribe():
+                try:
+                    handler(item)
+                except Exception as e:  # a malformed sample must not end the stream
+                    self._bad_samples += 1
+                    if self._bad_samples <= 3:
+                        log.warning("telemetry: bad %s sample ignored: %s",
+                                    handler.__name__[4:], e)
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:
+            log.error("telemetry stream %s ended: %s", handler.__name__[4:], e)
+
+    # ---- stream handlers (tolerate NaN: they are stored, the daemon judges them)
+    def _on_posvel(self, pv) -> None:
+        p, v = pv.position, pv.velocity
+        self.tel.pos_ned_m = (float(p.north_m), float(p.east_m), float(p.down_m))
+        self.tel.vel_ned_m_s = (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s))
+        self.tel.t_pos_s = self.clock()
+        self.tel.n_pos += 1
+
+    def _on_att(self, q) -> None:
+        self.tel.q_ned_frd = (float(q.w), float(q.x), float(q.y), float(q.z))
+        self.tel.t_att_s = self.clock()
+        self.tel.n_att += 1
+
+    def _on_rates(self, r) -> None:
+        self.tel.rates_frd_rad_s = (float(r.roll_rad_s), float(r.pitch_rad_s),
+                                    float(r.yaw_rad_s))
+
+    def _on_armed(self, armed) -> None:
+        armed = bool(armed)
+        if armed and not self.tel.armed:
+            # the z the vehicle had on the ground: the reference of every height
+            z = self.tel.pos_ned_m[2] if self.tel.pos_ned_m else math.nan
+            if math.isfinite(z) and self.tel.landed in (Landed.ON_GROUND, Landed.UNKNOWN):
+                self.ground_z_ned_m = z
+                log.info("armed; ground z (NED) = %.3f m", z)
+            else:
+                log.info("armed (ground z not taken: not on the ground)")
+        elif not armed and self.tel.armed:
+            log.info("disarmed")
+        self.tel.armed = armed
+
+    def _on_mode(self, fm) -> None:
+        new = mode_from_mavsdk(fm)
+        old = self.tel.mode
+        self.tel.mode = new
+        if new != old:
+            log.info("flight mode %s -> %s", old.value, new.value)
+            for cb in list(self._mode_listeners):
+                cb(old, new)
+
+    def _on_landed(self, ls) -> None:
+        self.tel.landed = landed_from_mavsdk(ls)
+
+    def _on_health(self, h) -> None:
+        self.tel.local_position_ok = bool(h.is_local_position_ok)
+
+    def on_mode_change(self, cb: ModeListener) -> None:
+        self._mode_listeners.append(cb)
+
+    # ---- state for the daemon
+    def take_ground_z(self) -> float | None:
+        """Use the current z as the ground reference (on the ground, before arming)."""
+        p = self.tel.pos_ned_m
+        if p is not None and math.isfinite(p[2]):
+            self.ground_z_ned_m = p[2]
+        return self.ground_z_ned_m
+
+    def odometry(self, t_s: float) -> Odometry | None:
+        """The newest sample as core Odometry stamped ``t_s`` (None before the first).
+
+        The caller checks ``odometry_age_s`` and ``Odometry.is_finite``."""
+        tel = self.tel
+        if tel.pos_ned_m is None or tel.q_ned_frd is None:
+            return None
+        gz = self.ground_z_ned_m if self.ground_z_ned_m is not None else 0.0
+        return odometry_from_px4(t_s, tel.pos_ned_m, tel.vel_ned_m_s, tel.q_ned_frd,
+                                 tel.rates_frd_rad_s, gz)
+
+    def odometry_age_s(self) -> float:
+        return self.clock() - min(self.tel.t_pos_s, self.tel.t_att_s)
+
+    @property
+    def connected(self) -> bool:
+        return self._system is not None and self._system._system.is_connected()
+
+    async def wait_local_position(self, timeout_s: float, poll_s: float = 0.05,
+                                  min_samples: int = 10) -> None:
+        """Wait for a fresh, finite local position; LinkError on timeout.
+
+        PX4 streams LOCAL_POSITION_NED only while its estimate is valid, and MAVSDK's
+        ``is_local_position_ok`` comes from SYS_STATUS bits whose meaning has moved between
+        versions, so the stream itself is the test (the flag, when set, is logged)."""
+        t_end = self.clock() + timeout_s
+        n0 = self.tel.n_pos
+        while self.clock() < t_end:
+            p = self.tel.pos_ned_m
+            if p is not None and all(math.isfinite(v) for v in p) and \
+                    self.odometry_age_s() < 0.5 and self.tel.n_pos - n0 >= min_samples:
+                log.info("local position valid (health flag %s)",
+                         "set" if self.tel.local_position_ok else "not reported")
+                return
+            await asyncio.sleep(poll_s)
+        raise LinkError(f"no valid local position within {timeout_s:g} s")
+
+    # ---- commands
+    async def set_setpoint(self, sp: Setpoint) -> None:
+        from mavsdk.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
+
+        gz = self.ground_z_ned_m if self.ground_z_ned_m is not None else 0.0
+        px = setpoint_to_px4(sp, gz)
+        await self.offboard.set_position_velocity_acceleration_ned(
+            PositionNedYaw(*px.pos_ned_m, px.yaw_ned_deg),
+            VelocityNedYaw(*px.vel_ned_m_s, px.yaw_ned_deg),
+            AccelerationNed(*px.acc_ned_m_s2))
+
+    async def start_offboard(self) -> None:
+        try:
+            await self.offboard.start()
+        except Exception as e:
+            raise LinkError(f"offboard start refused: {e}") from None
+
+    async def arm(self) -> None:
+        if self.ground_z_ned_m is None:
+            self.take_ground_z()
+        try:
+            await self.action.arm()
+        except Exception as e:
+            raise LinkError(f"arming refused: {e}") from None
+
+    async def takeoff(self, alt_m: float) -> None:
+        try:
+            await self.action.set_takeoff_altitude(float(alt_m))
+            await self.action.takeoff()
+        except Exception as e:
+            raise LinkError(f"takeoff refused: {e}") from None
+
+    async def hold(self) -> bool:
+        try:
+            await self.action.hold()
+            return True
+        except Exception as e:
+            log.error("hold command failed: %s", e)
+            return False
+
+    async def land(self) -> bool:
+        try:
+            await self.action.land()
+            return True
+        except Exception as e:
+            log.error("land command failed: %s", e)
+            return False
+
+    def hold_blocking(self) -> bool:
+        """Hold from a plain thread (the stall guard): MAVSDK's synchronous call."""
+        if self.action is None:
+            return False
+        try:
+            self.action._plugin.hold()
+            return True
+        except Exception as e:
+            log.error("hold command (from the stall guard) failed: %s", e)
+            return False
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        if self._mavsdk is not None:
+            with contextlib.suppress(Exception):
+                self._mavsdk.destroy()
+
+
+class StallGuard:
+    """Leaves offboard (Hold) when the control loop stops advancing.
+
+    A plain thread, because a hung asyncio loop cannot run its own watchdog. MAVSDK re-sends
+    the last setpoint by itself, so without this PX4 would keep flying a stale setpoint. The
+    loop calls :meth:`tick` each time it completes a tick; when ``armed`` and no tick came for
+    ``stall_s``, ``on_stall(age_s)`` runs once on this thread (until :meth:`reset`).
+    """
+
+    def __init__(self, stall_s: float, on_stall: Callable[[float], None], *,
+                 clock: Callable[[], float] = time.monotonic, poll_s: float = 0.02):
+        self.stall_s = stall_s
+        self.on_stall = on_stall
+        self.clock = clock
+        self.poll_s = poll_s
+        self._last = clock()
+        self._armed = False
+        self._fired = False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="snamd-stall-guard",
+                                        daemon=True)
+        self.fired_at: float | None = None
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def tick(self) -> None:
+        self._last = self.clock()
+
+    def arm(self, on: bool) -> None:
+        """Watch only while snamd commands the vehicle."""
+        self._last = self.clock()
+        self._armed = on
+
+    @property
+    def fired(self) -> bool:
+        return self._fired
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.poll_s):
+            age = self.clock() - self._last
+            if self._armed and not self._fired and age > self.stall_s:
+                self._fired = True
+                self.fired_at = self.clock()
+                try:
+                    self.on_stall(age)
+                except Exception as e:  # logged, the thread lives on
+                    log.error("stall guard reaction failed: %s", e)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)

@@ -1,0 +1,112 @@
+"""The daemon's pure safety checks: geofence, setpoint step cap, tilt, odometry watch."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from snamd.frames import quat_multiply
+from snamd.safety import OdometryWatch, SetpointGuard, tilt_exceeded
+from snamd.types import Odometry, Setpoint
+
+
+def _sp(x, y, z=0.7, acc=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0)):
+    return Setpoint((x, y, z), 0.0, acc, vel)
+
+
+def test_inside_the_fence_is_untouched():
+    g = SetpointGuard((-1, -1, 0.2), (1, 1, 2), 0.5)
+    v = g.apply(_sp(0.3, -0.2, acc=(0.5, 0.0, 0.0)))
+    assert not v.fenced and not v.step_capped
+    assert v.setpoint == _sp(0.3, -0.2, acc=(0.5, 0.0, 0.0))
+
+
+def test_fence_clamps_and_stops_pushing_outwards():
+    g = SetpointGuard((-1, -1, 0.2), (1, 1, 2), 10.0)
+    v = g.apply(_sp(3.0, -0.5, z=0.0, acc=(1.0, -0.3, 0.0), vel=(0.2, 0.1, -0.1)))
+    assert v.fenced
+    assert v.setpoint.pos_enu_m == (1.0, -0.5, 0.2)
+    # pushing out through +x and down through the floor is removed; y is inside: kept
+    assert v.setpoint.acc_ff_enu_m_s2 == (0.0, -0.3, 0.0)
+    assert v.setpoint.vel_ff_enu_m_s == (0.0, 0.1, 0.0)
+
+
+def test_fence_keeps_feedforward_pointing_back_inside():
+    g = SetpointGuard((-1, -1, 0.2), (1, 1, 2), 10.0)
+    v = g.apply(_sp(-2.0, 0.0, acc=(0.4, 0.0, 0.0)))
+    assert v.setpoint.pos_enu_m[0] == -1.0
+    assert v.setpoint.acc_ff_enu_m_s2[0] == 0.4
+
+
+def test_step_cap_limits_the_jump_along_its_direction():
+    g = SetpointGuard((-10, -10, 0), (10, 10, 5), 0.5)
+    g.reset((0.0, 0.0, 0.7))
+    v = g.apply(_sp(3.0, 4.0))
+    assert v.step_capped
+    p = np.array(v.setpoint.pos_enu_m)
+    assert np.linalg.norm(p - (0, 0, 0.7)) == pytest.approx(0.5)
+    assert p[0] / p[1] == pytest.approx(3 / 4)
+    # the next step starts from the capped setpoint
+    v2 = g.apply(_sp(3.0, 4.0))
+    assert np.linalg.norm(np.array(v2.setpoint.pos_enu_m) - p) == pytest.approx(0.5)
+
+
+def test_small_steps_pass_and_first_setpoint_is_not_capped_without_reference():
+    g = SetpointGuard((-10, -10, 0), (10, 10, 5), 0.05)
+    assert not g.apply(_sp(5.0, 5.0)).step_capped
+    assert not g.apply(_sp(5.04, 5.0)).step_capped
+
+
+def _q_roll(a):
+    return (math.cos(a / 2), math.sin(a / 2), 0.0, 0.0)
+
+
+def _q_pitch(a):
+    return (math.cos(a / 2), 0.0, math.sin(a / 2), 0.0)
+
+
+@pytest.mark.parametrize("q,bad", [
+    (_q_roll(math.radians(25)), False),
+    (_q_roll(math.radians(-25)), False),
+    (_q_roll(math.radians(35)), True),
+    (_q_roll(math.radians(-35)), True),     # the lab's code missed the absolute value
+    (_q_pitch(math.radians(-40)), True),
+    (_q_pitch(math.radians(31)), True),
+])
+def test_tilt_uses_absolute_roll_and_pitch(q, bad):
+    assert tilt_exceeded(q, math.radians(30))[0] is bad
+
+
+def test_tilt_ignores_yaw():
+    yaw = (math.cos(1.2), 0.0, 0.0, math.sin(1.2))
+    q = quat_multiply(yaw, _q_roll(math.radians(20)))
+    exceeded, roll, _ = tilt_exceeded(q, math.radians(30))
+    assert not exceeded and roll == pytest.approx(math.radians(20))
+
+
+def _odom(t, finite=True):
+    x = 0.0 if finite else math.nan
+    return Odometry(t, (x, 0.0, 0.7), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), 0.0)
+
+
+def test_odometry_watch_stale_reacts_at_once_and_nan_after_timeout():
+    w = OdometryWatch(0.2)
+    assert w.update(0.0, _odom(0.0), 0.01) is None
+    assert w.update(0.02, _odom(0.02), 0.25) == "stale"
+    w = OdometryWatch(0.2)
+    assert w.update(0.0, _odom(0.0), 0.01) is None
+    # a short NaN burst is ridden out (the core holds its last setpoint) ...
+    for k in range(1, 10):
+        assert w.update(0.02 * k, _odom(0.02 * k, False), 0.01) is None
+    # ... a long one is not
+    assert w.update(0.24, _odom(0.24, False), 0.01) == "non-finite"
+    # and finite samples clear it
+    assert w.update(0.26, _odom(0.26), 0.01) is None
+
+
+def test_odometry_watch_missing():
+    w = OdometryWatch(0.2)
+    assert w.update(0.0, None, math.inf) is None
+    assert w.update(0.3, None, math.inf) == "missing"
