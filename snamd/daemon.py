@@ -178,11 +178,12 @@ class Daemon:
         from .sdnotify import LoopWatchdog
         self.watchdog = LoopWatchdog(notifier, clock=clock)
         self.link = link or MavlinkLink(self.d.connection, rate_hz=self.d.telemetry_rate_hz,
-                                        clock=clock)
+                                        clock=clock, mc_yaw_p=self.d.px4_mc_yaw_p)
         self.arm_source = arm_source
         self.stop_reason: str | None = None
-        self.stall_guard = StallGuard(self.d.loop_stall_s / self.scale, self._on_stall,
-                                      clock=clock)
+        # safety timeouts are wall-clock seconds (as MAVSDK's and PX4's timers are), also
+        # when a simulation runs faster than real time
+        self.stall_guard = StallGuard(self.d.loop_stall_s, self._on_stall, clock=clock)
         self.stats = LoopStats()
         self._stall_logged = False
         self._block_next_s = 0.0
@@ -213,7 +214,7 @@ class Daemon:
     def _on_stall(self, age_s: float) -> None:
         # on the stall guard's thread: the asyncio loop is not running
         log.error("control loop stalled %.2f s (limit %.2f s): leaving offboard (Hold)",
-                  age_s * self.scale, self.d.loop_stall_s)
+                  age_s, self.d.loop_stall_s)
         ok = False
         with contextlib.suppress(Exception):
             off = self.link.offboard
@@ -571,8 +572,7 @@ class Daemon:
                     end_reason, end_why, action = EndReason.STOPPED, self.stop_reason, "hold"
                     break
                 odom = link.odometry(self._core_t(min(tel.t_pos_s, now)))
-                age = link.odometry_age_s() * self.scale
-                why = watch.update(t, odom, age)
+                why = watch.update(now, odom, link.odometry_age_s())
                 if why is not None:
                     end_reason, action = EndReason.FAULT, "hold"
                     end_why = f"odometry {why} for more than {d.odom_timeout_s:g} s: Hold"

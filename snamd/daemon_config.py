@@ -37,6 +37,8 @@ class DaemonConfig:
     connect_timeout_s: float = num(30.0, 1.0, 3600.0, "per attempt; the daemon retries")
     local_position_timeout_s: float = num(60.0, 1.0, 3600.0)
     telemetry_rate_hz: float = num(50.0, 10.0, 250.0, "position and attitude streams")
+    px4_mc_yaw_p: float = num(2.8, 0.0, 20.0, "PX4's MC_YAW_P: the yaw-rate feed-forward is "
+                              "sent as a yaw-setpoint lead of rate / MC_YAW_P (0: dropped)")
     end_action: str = choice("hold", ("hold", "land"), "what the vehicle does after a mission")
     takeoff_alt_m: float = num(0.7, 0.2, 5.0, "sim mode: take-off height")
     hover_calibration_s: float = num(1.0, 0.0, 30.0,
@@ -50,8 +52,8 @@ class DaemonConfig:
     geofence_max_enu_m: tuple[float, ...] = seq((5.0, 5.0, 2.0), -10000.0, 10000.0, 3)
     max_setpoint_step_m: float = num(0.5, 0.01, 10.0, "largest setpoint jump per tick")
     max_tilt_deg: float = num(30.0, 5.0, 80.0, "|roll| or |pitch| beyond this -> Land")
-    odom_timeout_s: float = num(0.2, 0.02, 5.0, "no valid odometry this long -> Hold")
-    loop_stall_s: float = num(0.2, 0.02, 5.0, "control loop stalled this long -> Hold")
+    odom_timeout_s: float = num(0.2, 0.02, 5.0, "no valid odometry this long -> Hold (wall s)")
+    loop_stall_s: float = num(0.2, 0.02, 5.0, "loop stalled this long -> Hold (wall s)")
     record: bool = True      # the flight recorder (recording.mcap in the mission folder)
     record_max_mb: float = num(512.0, 1.0, 100000.0, "recording size limit")
     time_scale: float = num(1.0, 0.1, 10.0, "sim only: the sim autopilot's --speed")

@@ -21,8 +21,12 @@ What MAVSDK does by itself and what that means for us (measured or from its sour
 * Setpoints go out as SET_POSITION_TARGET_LOCAL_NED with position, velocity and
   acceleration (``set_position_velocity_acceleration_ned``): the contact force rides on the
   acceleration feed-forward, as the core's Setpoint documents. MAVSDK's offboard API has no
-  yaw rate beside a yaw, so the core's yaw-rate feed-forward is not sent (PX4 then runs its
-  yaw loop on the yaw setpoint alone).
+  yaw rate beside a yaw, so the core's yaw-rate feed-forward cannot be sent. Instead it
+  becomes a lead on the yaw setpoint: PX4's yaw loop is proportional (rate setpoint =
+  MC_YAW_P * yaw error), so a setpoint ``yaw + yaw_rate_ff / MC_YAW_P`` asks for exactly
+  the feed-forward rate once the vehicle turns at it. Without it the vehicle lags its yaw
+  setpoint in every turn (measured in the lock-step sim: box ends stuck_gave_up with the
+  feed-forward dropped, closes the loop at 99.3 % area accuracy with the lead).
 * Flight modes are compared as enum members: on Python 3.11 ``str(FlightMode.OFFBOARD)``
   is "7".
 * ``health_all_ok`` needs GPS; indoors (motion capture) we wait for
@@ -125,12 +129,17 @@ class Px4Setpoint:
     acc_ned_m_s2: tuple[float, float, float]
 
 
-def setpoint_to_px4(sp: Setpoint, ground_z_ned_m: float) -> Px4Setpoint:
-    """The core's ENU setpoint (z = height above ground) -> PX4 local NED."""
+def setpoint_to_px4(sp: Setpoint, ground_z_ned_m: float,
+                    mc_yaw_p: float = 0.0) -> Px4Setpoint:
+    """The core's ENU setpoint (z = height above ground) -> PX4 local NED.
+
+    ``mc_yaw_p`` > 0 (PX4's MC_YAW_P, 1/s) turns the yaw-rate feed-forward into a lead on
+    the yaw setpoint (see the module docstring); 0 drops it."""
     x, y, z = sp.pos_enu_m
     vx, vy, vz = sp.vel_ff_enu_m_s
     ax, ay, az = sp.acc_ff_enu_m_s2
-    yaw_ned = math.degrees(wrap_2pi(yaw_enu_to_ned(sp.yaw_rad)))
+    yaw_enu = sp.yaw_rad + (sp.yaw_rate_ff_rad_s / mc_yaw_p if mc_yaw_p > 0 else 0.0)
+    yaw_ned = math.degrees(wrap_2pi(yaw_enu_to_ned(yaw_enu)))
     if yaw_ned > 180.0:
         yaw_ned -= 360.0
     return Px4Setpoint((float(y), float(x), float(ground_z_ned_m - z)), yaw_ned,
@@ -168,8 +177,9 @@ class MavlinkLink:
     """
 
     def __init__(self, url: str = DEFAULT_URL, *, rate_hz: float = 50.0,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, mc_yaw_p: float = 2.8):
         self.url = url
+        self.mc_yaw_p = mc_yaw_p
         self.rate_hz = rate_hz
         self.clock = clock
         self.tel = Telemetry()
@@ -340,7 +350,7 @@ class MavlinkLink:
         from mavsdk.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
 
         gz = self.ground_z_ned_m if self.ground_z_ned_m is not None else 0.0
-        px = setpoint_to_px4(sp, gz)
+        px = setpoint_to_px4(sp, gz, self.mc_yaw_p)
         await self.offboard.set_position_velocity_acceleration_ned(
             PositionNedYaw(*px.pos_ned_m, px.yaw_ned_deg),
             VelocityNedYaw(*px.vel_ned_m_s, px.yaw_ned_deg),
