@@ -62,6 +62,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    import faulthandler
     import logging
 
     from .daemon import run_daemon
@@ -71,6 +72,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         fc = load_daemon_config(args.config, args.profile)
     except ConfigError as e:
         return _fail(str(e))
+    # a watchdog kill (SIGABRT) or a crash leaves the stuck loop's Python stack in the log
+    faulthandler.enable()
     logging.basicConfig(level=getattr(logging, args.log_level.upper()),
                         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
                         stream=sys.stderr)

@@ -42,6 +42,7 @@ import math
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -62,6 +63,8 @@ from .types import ArmAngles, EndReason, Setpoint, State
 
 log = logging.getLogger("snamd.daemon")
 
+SWITCH_INTERVAL_S = 0.0005
+OFFBOARD_CONFIRM_S = 3.0   # MAVSDK, too, gives PX4's heartbeats 3 s to show OFFBOARD
 FAULT_INJECT_ENV = "SNAMD_FAULT_INJECT"   # "1": SIGUSR1 blocks the loop for 0.5 s (tests)
 
 
@@ -187,6 +190,7 @@ class Daemon:
         self.stats = LoopStats()
         self._stall_logged = False
         self._block_next_s = 0.0
+        self._mission_t0: float | None = None
         self.missions_flown = 0
         self.last_mission_dir: Path | None = None
         self._log_listener: logging.handlers.QueueListener | None = None
@@ -206,6 +210,7 @@ class Daemon:
         if self.stop_reason is None:
             log.warning("%s: holding, flushing the map and exiting", why)
             self.stop_reason = why
+            self.notifier.stopping(why)
 
     def _inject_block(self) -> None:
         log.warning("fault injection: the control loop will block for 0.5 s")
@@ -301,6 +306,9 @@ class Daemon:
 
     # ------------------------------------------------------------------ main
     async def run(self) -> int:
+        # the writer, recorder and MAVSDK callback threads share the GIL with the loop:
+        # a shorter switch interval bounds how long a due tick waits for it (5 ms default)
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._start_logging()
         self._install_signals()
         try:
@@ -327,18 +335,25 @@ class Daemon:
                 break
             except LinkError as e:
                 log.error("%s; retrying", e)
+                # tell systemd the start is still in progress (READY=1 comes with the link)
+                self.notifier.extend_timeout_us(int((d.connect_timeout_s + 10.0) * 1e6))
                 await self._sleep_unless_stopped(2.0)
         if self.stop_reason is not None:
             return 0
         await self.link.start_telemetry()
         self.notifier.ready(f"link up ({d.connection})")
         self.notifier.status("waiting for a local position")
-        try:
-            await self._wait(lambda: self._local_position_ok(), d.local_position_timeout_s,
-                             "a valid local position")
-        except LinkError as e:
-            log.error("%s", e)
-            return 1 if d.mode == "sim" else 0
+        while True:
+            try:
+                await self._wait(lambda: self._local_position_ok(),
+                                 d.local_position_timeout_s, "a valid local position")
+                break
+            except LinkError as e:
+                if d.mode == "sim":
+                    log.error("%s", e)
+                    return 1
+                # a drone on the bench or an EKF still converging: keep waiting
+                log.warning("%s; still waiting", e)
         if self.stop_reason is not None:
             return 0
         self._start_arm_source()
@@ -467,9 +482,12 @@ class Daemon:
                 break
         if self.stop_reason:
             return False
+        # the mission clock starts when the mode command goes out: MAVSDK's start() returns
+        # only once a heartbeat shows OFFBOARD (up to PX4's 1 s heartbeat period later, 0.7 s
+        # measured against the sim autopilot), PX4 switched on receipt
+        self._mission_t0 = self.clock()
         await link.start_offboard()
-        return await self._wait(lambda: link.tel.mode == Mode.OFFBOARD, 5.0,
-                                "PX4 to report OFFBOARD")
+        return True
 
     async def _drone_start(self) -> bool:
         """Real drone: wait for the pilot. Streams a hold-here setpoint once airborne so PX4
@@ -551,14 +569,31 @@ class Daemon:
         action = "none"           # what the vehicle is told at the end
         first_traversal_t = None
         next_progress = 0.0
-        self.t0 = self.clock()
+        seen_offboard = False
+        self.t0 = self._mission_t0 if self._mission_t0 is not None else self.clock()
+        self._mission_t0 = None
         t = 0.0
         try:
             async for now in self._ticks():
                 t = self._core_t(now)
                 tel = link.tel
-                # -- the pilot or a failsafe took the vehicle out of OFFBOARD
-                if tel.mode != Mode.OFFBOARD:
+                # -- the pilot or a failsafe took the vehicle out of OFFBOARD (the mode
+                # comes with PX4's 1 Hz heartbeat: right after the entry it may still show
+                # the previous mode)
+                if self.stall_guard.fired:   # it has already sent PX4 to Hold
+                    end_reason, end_why, action = EndReason.FAULT, "control loop stalled: " \
+                        "left offboard (Hold)", "none"
+                    break
+                if tel.mode == Mode.OFFBOARD:
+                    seen_offboard = True
+                elif not seen_offboard and now - self.t0 < OFFBOARD_CONFIRM_S:
+                    pass
+                elif not seen_offboard:
+                    end_reason, end_why = EndReason.FAULT, "PX4 accepted OFFBOARD but its " \
+                        f"heartbeats did not show it within {OFFBOARD_CONFIRM_S:g} s"
+                    action = "hold"
+                    break
+                else:
                     if self.stall_guard.fired:
                         end_reason, end_why = EndReason.FAULT, "control loop stalled: left " \
                             "offboard (Hold)"

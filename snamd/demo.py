@@ -87,112 +87,161 @@ def _read_trajectory(path: Path) -> SimpleNamespace:
     return SimpleNamespace(t=t, xy=xy, state=st)
 
 
-def run_demo(world_arg: str, out: Path, *, speed: float = 1.0, profile: str | None = None,
-             config: str | None = None, seed: int = 0, max_time_s: float | None = None,
-             quiet: bool = False, sim_config: str | None = None,
-             extra_autopilot_args: list[str] | None = None,
-             env: dict[str, str] | None = None) -> dict[str, Any]:
-    """Fly one demo mission; returns the final metrics (raises RuntimeError on failure)."""
-    from sim_bridge.metrics import compute_mission_metrics
-    from sim_bridge.worlds import load_world
+class DemoRun:
+    """The two processes of a demo mission; tests drive faults through :meth:`control`."""
 
-    from .map_writer import read_ply_points
-    from .mission_log import write_metrics, write_plot
+    def __init__(self, world_arg: str, out: Path, *, speed: float = 1.0,
+                 profile: str | None = None, config: str | None = None, seed: int = 0,
+                 max_time_s: float | None = None, quiet: bool = False,
+                 sim_config: str | None = None, daemon_overrides: dict | None = None,
+                 env: dict[str, str] | None = None):
+        from sim_bridge.worlds import load_world
 
-    world = load_world(world_arg)
-    user = read_yaml(config) if config else None
-    if user is not None and not isinstance(user, dict):
-        raise ValueError(f"{config}: expected a mapping at the top level")
-    out.mkdir(parents=True, exist_ok=True)
-    simdir = out / "sim"
-    simdir.mkdir(exist_ok=True)
-    mav_port, arm_port = free_udp_port(), free_udp_port()
-    dcfg = demo_daemon_config(user, mav_port=mav_port, arm_port=arm_port, speed=speed,
-                              profile=profile, max_time_s=max_time_s)
-    cfg_path = out / "daemon.yaml"
-    cfg_path.write_text(yaml.safe_dump(dcfg, sort_keys=False))
-    child_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
+        self.world_arg = world_arg
+        self.world = load_world(world_arg)
+        self.out = Path(out)
+        self.speed = speed
+        self.seed = seed
+        self.max_time_s = max_time_s
+        self.quiet = quiet
+        user = read_yaml(config) if config else None
+        if user is not None and not isinstance(user, dict):
+            raise ValueError(f"{config}: expected a mapping at the top level")
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.simdir = self.out / "sim"
+        self.simdir.mkdir(exist_ok=True)
+        mav_port, arm_port = free_udp_port(), free_udp_port()
+        self.control_addr = ("127.0.0.1", free_udp_port())
+        dcfg = demo_daemon_config(user, mav_port=mav_port, arm_port=arm_port, speed=speed,
+                                  profile=profile, max_time_s=max_time_s)
+        if daemon_overrides:
+            dcfg["daemon"].update(daemon_overrides)
+        self.cfg_path = self.out / "daemon.yaml"
+        self.cfg_path.write_text(yaml.safe_dump(dcfg, sort_keys=False))
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
+        self.ap_cmd = [sys.executable, "-m", "sim_bridge.mavlink_autopilot",
+                       "--world", world_arg, "--speed", f"{speed:g}",
+                       "--target", f"udp:127.0.0.1:{mav_port}",
+                       "--bind", f"127.0.0.1:{free_udp_port()}",
+                       "--arm-feed", f"127.0.0.1:{arm_port}",
+                       "--control", f"{self.control_addr[0]}:{self.control_addr[1]}",
+                       "--truth-out", str(self.simdir), "--seed", str(seed)]
+        if config:
+            self.ap_cmd += ["--config", str(config)]
+        if profile:
+            self.ap_cmd += ["--profile", profile]
+        if sim_config:
+            self.ap_cmd += ["--sim-config", str(sim_config)]
+        self.d_cmd = [sys.executable, "-m", "snamd.cli", "run", "--config", str(self.cfg_path),
+                      "--mission-dir", str(self.out)]
+        self.lines: list[str] = []
+        self.ap: subprocess.Popen | None = None
+        self.dm: subprocess.Popen | None = None
 
-    ap_cmd = [sys.executable, "-m", "sim_bridge.mavlink_autopilot", "--world", world_arg,
-              "--speed", f"{speed:g}", "--target", f"udp:127.0.0.1:{mav_port}",
-              "--arm-feed", f"127.0.0.1:{arm_port}", "--truth-out", str(simdir),
-              "--seed", str(seed)]
-    if config:
-        ap_cmd += ["--config", str(config)]
-    if profile:
-        ap_cmd += ["--profile", profile]
-    if sim_config:
-        ap_cmd += ["--sim-config", str(sim_config)]
-    ap_cmd += list(extra_autopilot_args or [])
-    d_cmd = [sys.executable, "-m", "snamd.cli", "run", "--config", str(cfg_path),
-             "--mission-dir", str(out)]
-    ap_log = (simdir / "autopilot.log").open("wb")
-    ap = subprocess.Popen(ap_cmd, stdout=ap_log, stderr=subprocess.STDOUT, env=child_env)
-    dm = subprocess.Popen(d_cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                          env=child_env)
-    lines: list[str] = []
-    relay = threading.Thread(target=_relay, args=(dm.stdout, None if quiet else sys.stdout,
-                                                  "  ", lines), daemon=True)
-    relay.start()
-    mission_s = (max_time_s if max_time_s is not None else 600.0)
-    timeout_s = mission_s / speed + 120.0
-    wall0 = time.monotonic()
-    try:
-        rc = dm.wait(timeout=timeout_s)
-    except (subprocess.TimeoutExpired, KeyboardInterrupt) as e:
-        dm.send_signal(signal.SIGTERM)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            dm.wait(timeout=20)
-        if dm.poll() is None:
-            dm.kill()
-        if isinstance(e, KeyboardInterrupt):
-            raise
-        rc = -1
-    finally:
-        if ap.poll() is None:
-            ap.send_signal(signal.SIGTERM)
+    def start(self) -> None:
+        self._ap_log = (self.simdir / "autopilot.log").open("wb")
+        self.ap = subprocess.Popen(self.ap_cmd, stdout=self._ap_log, stderr=subprocess.STDOUT,
+                                   env=self.env)
+        self.dm = subprocess.Popen(self.d_cmd, stdout=subprocess.PIPE,
+                                   stderr=subprocess.STDOUT, env=self.env)
+        self._relay = threading.Thread(
+            target=_relay, args=(self.dm.stdout, None if self.quiet else sys.stdout, "  ",
+                                 self.lines), daemon=True)
+        self._relay.start()
+        self.wall0 = time.monotonic()
+
+    def control(self, command: str, timeout_s: float = 2.0) -> str:
+        """One command on the sim autopilot's fault-injection channel; its reply."""
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.settimeout(timeout_s)
+            s.sendto(command.encode(), self.control_addr)
+            return s.recv(65536).decode(errors="replace")
+
+    def wait(self, timeout_s: float | None = None) -> int:
+        """Wait for the daemon to end its mission; then stop the autopilot."""
+        assert self.dm is not None and self.ap is not None
+        if timeout_s is None:
+            mission_s = self.max_time_s if self.max_time_s is not None else 600.0
+            timeout_s = mission_s / self.speed + 120.0
+        try:
+            rc = self.dm.wait(timeout=timeout_s)
+        except (subprocess.TimeoutExpired, KeyboardInterrupt) as e:
+            self.dm.send_signal(signal.SIGTERM)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.dm.wait(timeout=20)
+            if self.dm.poll() is None:
+                self.dm.kill()
+            self.stop_autopilot()
+            if isinstance(e, KeyboardInterrupt):
+                raise
+            rc = -1
+        self.stop_autopilot()
+        self.wall_s = time.monotonic() - self.wall0
+        (self.out / "daemon-output.txt").write_text("\n".join(self.lines) + "\n")
+        return rc
+
+    def stop_autopilot(self) -> None:
+        if self.ap is not None and self.ap.poll() is None:
+            self.ap.send_signal(signal.SIGTERM)
             try:
-                ap.wait(timeout=10)
+                self.ap.wait(timeout=10)
             except subprocess.TimeoutExpired:
-                ap.kill()
-                ap.wait()
-        ap_log.close()
-        relay.join(timeout=5)
-    wall = time.monotonic() - wall0
-    (out / "daemon-output.txt").write_text("\n".join(lines) + "\n")
+                self.ap.kill()
+                self.ap.wait()
+        if getattr(self, "_ap_log", None) is not None:
+            self._ap_log.close()
+        if getattr(self, "_relay", None) is not None:
+            self._relay.join(timeout=5)
+
+    def finish(self) -> dict[str, Any]:
+        """Ground-truth metrics (as ``snamd sim`` computes them) and map.png."""
+        from sim_bridge.metrics import compute_mission_metrics
+
+        from .map_writer import read_ply_points
+        from .mission_log import write_metrics, write_plot
+        from .types import EndReason
+
+        out = self.out
+        try:
+            dm_metrics = json.loads((out / "metrics.json").read_text())
+        except (OSError, ValueError) as e:
+            raise RuntimeError(f"the daemon left no readable metrics.json ({e})") from None
+        truth: dict[str, Any] = {}
+        with contextlib.suppress(OSError, ValueError):
+            truth = json.loads((self.simdir / "truth.json").read_text())
+        pts = read_ply_points(out / "map.ply")
+        first_touch = truth.get("first_contact_s")
+        first_trav = dm_metrics.get("first_traversal_s")
+        latency = first_trav - first_touch \
+            if first_touch is not None and first_trav is not None else None
+        end = dm_metrics.get("end_reason")
+        metrics = compute_mission_metrics(
+            self.world, pts, flight_time_s=float(dm_metrics.get("flight_time_s") or 0.0),
+            map_bytes=(out / "map.ply").stat().st_size, contact_latency_s=latency,
+            loop_closed=bool(dm_metrics.get("loop_closed")),
+            end_reason=EndReason(end) if end else None, profile=dm_metrics.get("profile"),
+            seed=self.seed, world_name=self.world.name,
+            extra={"source": "demo", "speed": self.speed,
+                   "wall_time_s": getattr(self, "wall_s", None),
+                   "first_true_touch_s": first_touch, "first_traversal_s": first_trav,
+                   "daemon": {k: v for k, v in dm_metrics.items() if k != "config"},
+                   "sim": truth, "config": dm_metrics.get("config")})
+        write_metrics(out / "metrics.json", metrics)
+        traj = _read_trajectory(out / "trajectory.csv")
+        title = f"demo {self.world.name} - profile {metrics.get('profile')} - {end or ''}"
+        write_plot(out / "map.png", traj, np.asarray(pts).reshape(-1, 3), self.world, title)
+        return metrics
+
+
+def run_demo(world_arg: str, out: Path, **kw) -> dict[str, Any]:
+    """Fly one demo mission; the final metrics (RuntimeError when the daemon fails)."""
+    run = DemoRun(world_arg, out, **kw)
+    run.start()
+    rc = run.wait()
     if rc != 0:
-        tail = "\n".join(lines[-15:])
+        tail = "\n".join(run.lines[-15:])
         raise RuntimeError(f"the daemon exited with code {rc}; its last lines:\n{tail}")
-    dm_metrics_path = out / "metrics.json"
-    try:
-        dm_metrics = json.loads(dm_metrics_path.read_text())
-    except (OSError, ValueError) as e:
-        raise RuntimeError(f"the daemon left no readable metrics.json ({e})") from None
-    truth: dict[str, Any] = {}
-    with contextlib.suppress(OSError, ValueError):
-        truth = json.loads((simdir / "truth.json").read_text())
-    pts = read_ply_points(out / "map.ply")
-    first_touch = truth.get("first_contact_s")
-    first_trav = dm_metrics.get("first_traversal_s")
-    latency = first_trav - first_touch if first_touch is not None and first_trav is not None \
-        else None
-    from .types import EndReason
-    end = dm_metrics.get("end_reason")
-    end_reason = EndReason(end) if end else None
-    metrics = compute_mission_metrics(
-        world, pts, flight_time_s=float(dm_metrics.get("flight_time_s") or 0.0),
-        map_bytes=(out / "map.ply").stat().st_size, contact_latency_s=latency,
-        loop_closed=bool(dm_metrics.get("loop_closed")), end_reason=end_reason,
-        profile=dm_metrics.get("profile"), seed=seed, world_name=world.name,
-        extra={"source": "demo", "speed": speed, "wall_time_s": wall,
-               "first_true_touch_s": first_touch, "first_traversal_s": first_trav,
-               "daemon": {k: v for k, v in dm_metrics.items() if k != "config"},
-               "sim": truth, "config": dm_metrics.get("config")})
-    write_metrics(dm_metrics_path, metrics)
-    traj = _read_trajectory(out / "trajectory.csv")
-    title = f"demo {world.name} - profile {metrics.get('profile')} - {end or ''}"
-    write_plot(out / "map.png", traj, np.asarray(pts).reshape(-1, 3), world, title)
-    return metrics
+    return run.finish()
 
 
 def default_out(world_arg: str) -> Path:

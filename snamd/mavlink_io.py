@@ -183,7 +183,9 @@ class MavlinkLink:
         self.rate_hz = rate_hz
         self.clock = clock
         self.tel = Telemetry()
-        self.ground_z_ned_m: float | None = None
+        self._ground_z_explicit: float | None = None
+        self._ground_z_armed: float | None = None
+        self._ground_z_candidate: float | None = None
         self._mavsdk = None
         self._system = None
         self.telemetry = None
@@ -258,6 +260,12 @@ class MavlinkLink:
         self.tel.vel_ned_m_s = (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s))
         self.tel.t_pos_s = self.clock()
         self.tel.n_pos += 1
+        z = self.tel.pos_ned_m[2]
+        if self.tel.landed == Landed.ON_GROUND and math.isfinite(z):
+            # the lowest z while the land detector says ON_GROUND: PX4's heartbeat (armed)
+            # and EXTENDED_SYS_STATE lag, the vehicle may be climbing when they arrive
+            c = self._ground_z_candidate
+            self._ground_z_candidate = z if c is None else max(c, z)
 
     def _on_att(self, q) -> None:
         self.tel.q_ned_frd = (float(q.w), float(q.x), float(q.y), float(q.z))
@@ -272,12 +280,13 @@ class MavlinkLink:
         armed = bool(armed)
         if armed and not self.tel.armed:
             # the z the vehicle had on the ground: the reference of every height
-            z = self.tel.pos_ned_m[2] if self.tel.pos_ned_m else math.nan
-            if math.isfinite(z) and self.tel.landed in (Landed.ON_GROUND, Landed.UNKNOWN):
-                self.ground_z_ned_m = z
-                log.info("armed; ground z (NED) = %.3f m", z)
+            if self._ground_z_explicit is None and self._ground_z_candidate is not None:
+                self._ground_z_armed = self._ground_z_candidate
+            gz = self.ground_z_ned_m
+            if gz is not None:
+                log.info("armed; ground z (NED) = %.3f m", gz)
             else:
-                log.info("armed (ground z not taken: not on the ground)")
+                log.info("armed (ground z unknown: never seen on the ground)")
         elif not armed and self.tel.armed:
             log.info("disarmed")
         self.tel.armed = armed
@@ -292,7 +301,10 @@ class MavlinkLink:
                 cb(old, new)
 
     def _on_landed(self, ls) -> None:
-        self.tel.landed = landed_from_mavsdk(ls)
+        new = landed_from_mavsdk(ls)
+        if new == Landed.ON_GROUND and self.tel.landed != Landed.ON_GROUND:
+            self._ground_z_candidate = None      # landed (again): a new ground
+        self.tel.landed = new
 
     def _on_health(self, h) -> None:
         self.tel.local_position_ok = bool(h.is_local_position_ok)
@@ -301,11 +313,19 @@ class MavlinkLink:
         self._mode_listeners.append(cb)
 
     # ---- state for the daemon
+    @property
+    def ground_z_ned_m(self) -> float | None:
+        """PX4 local z of the ground: set explicitly (sim mode, on the ground before
+        arming), else the lowest z seen while ON_GROUND before the last arming."""
+        if self._ground_z_explicit is not None:
+            return self._ground_z_explicit
+        return self._ground_z_armed
+
     def take_ground_z(self) -> float | None:
         """Use the current z as the ground reference (on the ground, before arming)."""
         p = self.tel.pos_ned_m
         if p is not None and math.isfinite(p[2]):
-            self.ground_z_ned_m = p[2]
+            self._ground_z_explicit = p[2]
         return self.ground_z_ned_m
 
     def odometry(self, t_s: float) -> Odometry | None:
