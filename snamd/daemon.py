@@ -400,7 +400,10 @@ class Daemon:
         if self.arm_source is None:
             from .imu_arms import make_arm_source
             try:
-                self.arm_source = make_arm_source(self.fc.arms)
+                veh = self.fc.snam.vehicle
+                self.arm_source = make_arm_source(
+                    self.fc.arms, len(veh.arm_azimuth_deg), neutral_deg=veh.arm_neutral_deg,
+                    range_deg=veh.arm_range_deg)
             except Exception as e:
                 log.error("arm sensors: %s; flying as a rigid drone (odometry-only wrench)", e)
                 self.arm_source = None
