@@ -127,24 +127,36 @@ class MissionFiles:
 
 
 class LoopStats:
-    """Lateness of each tick against its schedule (the loop's jitter), seconds."""
+    """Lateness of each tick against its schedule (the loop's jitter) and how long the
+    pieces of a tick took (the core step, the setpoint hand-off to MAVSDK), seconds."""
 
     def __init__(self) -> None:
         self.late_s: list[float] = []
+        self.step_s: list[float] = []
+        self.send_s: list[float] = []
         self.overruns = 0
+        self.cpu_share: float | None = None
 
     def add(self, late_s: float, period_s: float) -> None:
         self.late_s.append(late_s)
         if late_s > period_s:
             self.overruns += 1
 
+    @staticmethod
+    def _pct(xs: list[float], name: str) -> dict[str, float]:
+        if not xs:
+            return {}
+        a = np.abs(np.asarray(xs)) * 1e3
+        return {f"{name}_p50_ms": float(np.percentile(a, 50)),
+                f"{name}_p99_ms": float(np.percentile(a, 99)),
+                f"{name}_max_ms": float(a.max())}
+
     def summary(self) -> dict[str, Any]:
         if not self.late_s:
             return {"ticks": 0}
-        a = np.abs(np.asarray(self.late_s)) * 1e3
-        return {"ticks": len(a), "jitter_p50_ms": float(np.percentile(a, 50)),
-                "jitter_p99_ms": float(np.percentile(a, 99)), "jitter_max_ms": float(a.max()),
-                "overruns": self.overruns}
+        return {"ticks": len(self.late_s), **self._pct(self.late_s, "jitter"),
+                **self._pct(self.step_s, "core_step"), **self._pct(self.send_s, "setpoint_send"),
+                "overruns": self.overruns, "cpu_share_of_one_core": self.cpu_share}
 
 
 def _mission_folder(fc: DaemonFileConfig) -> Path:
@@ -573,6 +585,9 @@ class Daemon:
         first_traversal_t = None
         next_progress = 0.0
         seen_offboard = False
+        self.stall_guard.reset()
+        self.stats = LoopStats()          # the mission's own loop figures
+        cpu0, wall0 = time.process_time(), self.clock()
         self.t0 = self._mission_t0 if self._mission_t0 is not None else self.clock()
         self._mission_t0 = None
         t = 0.0
@@ -626,7 +641,9 @@ class Daemon:
                 if odom is None:
                     continue
                 arms = self._arms(odom.q_wb if odom.is_finite() else None, now)
+                c0 = self.clock()
                 res = core.step(t, odom, arms, armed=tel.armed)
+                self.stats.step_s.append(self.clock() - c0)
                 if self.recorder is not None:
                     self.recorder.record_step(t, odom, arms, tel.armed, res)
                 for e in res.events:
@@ -644,7 +661,9 @@ class Daemon:
                             logged.add(msg)
                             log.warning("t=%.2f %s (logged once)", t, msg)
                             self._event("safety", msg)
+                    c0 = self.clock()
                     await link.set_setpoint(v.setpoint)
+                    self.stats.send_s.append(self.clock() - c0)
                 files.add_row(t, odom.pos_enu_m, yaw_from_quat(odom.q_wb), res, None)
                 if d.progress_every_s and t >= next_progress:
                     log.info("progress t=%6.1f s  %-18s map points %d", t, res.state.name,
@@ -657,6 +676,9 @@ class Daemon:
                     break
         finally:
             self.stall_guard.arm(False)
+            wall = self.clock() - wall0
+            # the whole process (loop, MAVSDK's threads, writers) over the mission
+            self.stats.cpu_share = (time.process_time() - cpu0) / wall if wall > 0 else None
             if end_reason is None:     # an exception: hold the vehicle first
                 end_reason, end_why, action = EndReason.FAULT, "internal error", "hold"
             if end_reason in (EndReason.STOPPED, EndReason.FAULT):

@@ -192,6 +192,8 @@ class MavlinkLink:
         self.offboard = None
         self.action = None
         self._tasks: list[asyncio.Task] = []
+        self._subs: list = []
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._mode_listeners: list[ModeListener] = []
         self._bad_samples = 0
         self._closed = False
@@ -209,9 +211,11 @@ class MavlinkLink:
         try:
             await self._mavsdk.add_any_connection(self.url)
         except Exception as e:  # MavsdkConnectionError and friends: one line up
+            self._release()
             raise LinkError(f"cannot open MAVLink connection {self.url!r}: {e}") from None
         system = await self._mavsdk.first_autopilot(timeout_s)
         if system is None:
+            self._release()  # its threads and the listening port go with it
             raise LinkError(f"no autopilot heard on {self.url} within {timeout_s:g} s")
         self._system = system
         self.telemetry = TelemetryAsync(system)
@@ -220,38 +224,41 @@ class MavlinkLink:
         log.info("autopilot found on %s", self.url)
 
     async def start_telemetry(self) -> None:
-        """Ask for the streams at ``rate_hz`` and follow them in background tasks."""
+        """Ask for the streams at ``rate_hz`` and follow them.
+
+        The handlers run on MAVSDK's own callback thread and only store the newest sample
+        (an attribute assignment, atomic under the GIL): going through MAVSDK's asyncio
+        wrapper would wake the event loop for every message of every stream (about 250 per
+        second), which measurably delayed the control loop's ticks. Mode changes, which the
+        daemon reacts to, are handed to the loop with ``call_soon_threadsafe``."""
         t = self.telemetry
         for name in ("set_rate_position_velocity_ned", "set_rate_attitude_quaternion"):
             try:
                 await getattr(t, name)(self.rate_hz)
             except Exception as e:  # PX4 may refuse a rate; the default rate may still do
                 log.warning("telemetry: %s(%g) refused: %s", name, self.rate_hz, e)
-        loop = asyncio.get_running_loop()
-        self._tasks = [loop.create_task(self._follow(gen, fn), name=f"tel-{fn.__name__}")
-                       for gen, fn in (
-                           (t.subscribe_position_velocity_ned, self._on_posvel),
-                           (t.subscribe_attitude_quaternion, self._on_att),
-                           (t.subscribe_attitude_angular_velocity_body, self._on_rates),
-                           (t.subscribe_armed, self._on_armed),
-                           (t.subscribe_flight_mode, self._on_mode),
-                           (t.subscribe_landed_state, self._on_landed),
-                           (t.subscribe_health, self._on_health))]
+        self._loop = asyncio.get_running_loop()
+        plugin = t._plugin
+        for sub, fn in (("subscribe_position_velocity_ned", self._on_posvel),
+                        ("subscribe_attitude_quaternion", self._on_att),
+                        ("subscribe_attitude_angular_velocity_body", self._on_rates),
+                        ("subscribe_armed", self._on_armed),
+                        ("subscribe_flight_mode", self._on_mode),
+                        ("subscribe_landed_state", self._on_landed),
+                        ("subscribe_health", self._on_health)):
+            self._subs.append((sub, getattr(plugin, sub)(self._guarded(fn))))
 
-    async def _follow(self, subscribe, handler) -> None:
-        try:
-            async for item in subscribe():
-                try:
-                    handler(item)
-                except Exception as e:  # a malformed sample must not end the stream
-                    self._bad_samples += 1
-                    if self._bad_samples <= 3:
-                        log.warning("telemetry: bad %s sample ignored: %s",
-                                    handler.__name__[4:], e)
-        except asyncio.CancelledError:
-            raise
-        except Exception as e:
-            log.error("telemetry stream %s ended: %s", handler.__name__[4:], e)
+    def _guarded(self, handler):
+        """A malformed sample is logged (three times at most) and never ends the stream."""
+        def cb(item, _user_data=None) -> None:
+            try:
+                handler(item)
+            except Exception as e:
+                self._bad_samples += 1
+                if self._bad_samples <= 3:
+                    log.warning("telemetry: bad %s sample ignored: %s",
+                                handler.__name__[4:], e)
+        return cb
 
     # ---- stream handlers (tolerate NaN: they are stored, the daemon judges them)
     def _on_posvel(self, pv) -> None:
@@ -297,8 +304,12 @@ class MavlinkLink:
         self.tel.mode = new
         if new != old:
             log.info("flight mode %s -> %s", old.value, new.value)
+            loop = self._loop
             for cb in list(self._mode_listeners):
-                cb(old, new)
+                if loop is not None and not loop.is_closed():
+                    loop.call_soon_threadsafe(cb, old, new)
+                else:
+                    cb(old, new)
 
     def _on_landed(self, ls) -> None:
         new = landed_from_mavsdk(ls)
@@ -367,11 +378,17 @@ class MavlinkLink:
 
     # ---- commands
     async def set_setpoint(self, sp: Setpoint) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED (and MAVSDK's 20 Hz re-send of it from now on).
+
+        Called straight into MAVSDK's C library, not through its asyncio wrapper's executor:
+        the call only packs the message and hands it to the UDP/serial socket (tens of
+        microseconds, measured by bench_daemon as ``setpoint_send``), while the executor
+        round trip cost a thread hand-off per tick."""
         from mavsdk.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
 
         gz = self.ground_z_ned_m if self.ground_z_ned_m is not None else 0.0
         px = setpoint_to_px4(sp, gz, self.mc_yaw_p)
-        await self.offboard.set_position_velocity_acceleration_ned(
+        self.offboard._plugin.set_position_velocity_acceleration_ned(
             PositionNedYaw(*px.pos_ned_m, px.yaw_ned_deg),
             VelocityNedYaw(*px.vel_ned_m_s, px.yaw_ned_deg),
             AccelerationNed(*px.acc_ned_m_s2))
@@ -424,18 +441,30 @@ class MavlinkLink:
             log.error("hold command (from the stall guard) failed: %s", e)
             return False
 
+    def _release(self) -> None:
+        """Destroy the Mavsdk instance (a failed connect must not keep its port open)."""
+        if self._mavsdk is not None:
+            try:
+                self._mavsdk.destroy()
+            except Exception as e:
+                log.warning("MAVSDK destroy failed: %s", e)
+            self._mavsdk = None
+
     async def close(self) -> None:
         if self._closed:
             return
         self._closed = True
+        plugin = getattr(self.telemetry, "_plugin", None)
+        for sub, handle in self._subs:
+            with contextlib.suppress(Exception):
+                getattr(plugin, "un" + sub)(handle)
+        self._subs.clear()
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
-        if self._mavsdk is not None:
-            with contextlib.suppress(Exception):
-                self._mavsdk.destroy()
+        self._release()
 
 
 class StallGuard:
@@ -471,6 +500,12 @@ class StallGuard:
         """Watch only while snamd commands the vehicle."""
         self._last = self.clock()
         self._armed = on
+
+    def reset(self) -> None:
+        """Watch again after a stall was handled (``on_stall`` runs once per reset)."""
+        self._last = self.clock()
+        self.fired_at = None
+        self._fired = False
 
     @property
     def fired(self) -> bool:
