@@ -156,6 +156,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     r.set_defaults(func=cmd_run)
 
+    from .replay import add_replay_arguments
+
+    add_replay_arguments(sub.add_parser(
+        "replay", help="re-run the core on a flight recording; writes the mission files"))
+
     d = sub.add_parser("demo", help="a whole simulated mission over MAVLink: sim autopilot "
                                     "+ daemon as separate processes")
     d.add_argument("--world", default="box", help="bundled world NAME or a world YAML PATH")

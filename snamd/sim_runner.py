@@ -44,8 +44,12 @@ ProgressFn = Callable[[float, State, int], None]
 def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: int = 0,
             max_time_s: float | None = None, calibration_s: float = 1.0,
             progress: ProgressFn | None = None, progress_every_s: float = 5.0,
-            write_png: bool = True, recorder_factory=None) -> SimResult:
-    """Fly one mission; write map.ply, trajectory.csv, metrics.json (and map.png)."""
+            write_png: bool = True, recorder_factory=None, record: bool = True) -> SimResult:
+    """Fly one mission; write map.ply, trajectory.csv, metrics.json (and map.png).
+
+    ``record``: also write the flight recording ``recording.mcap`` (snamd.recorder) unless a
+    ``recorder_factory(out_dir, cfg)`` is given, which then decides.
+    """
     from sim_bridge.autopilot import EmulatedAutopilot
     from sim_bridge.metrics import compute_mission_metrics
     from sim_bridge.physics import XplorerSim
@@ -100,6 +104,9 @@ def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: 
     core = Core(cfg)
     writer = PlyMapWriter(out / "map.ply", binary=False)
     log = TrajectoryLog(out / "trajectory.csv")
+    if recorder_factory is None and record:
+        from .recorder import sim_recorder_factory
+        recorder_factory = sim_recorder_factory(world, seed)
     recorder = recorder_factory(out, cfg) if recorder_factory else None
     events: list[tuple[float, str]] = []
     all_pts: list[np.ndarray] = []
