@@ -433,7 +433,9 @@ class Daemon:
             return None
         a = src.latest(q_wb, mono_now)
         for ev in src.drain_events():
-            log.warning("arm sensors: %s", ev)
+            bad = any(w in ev for w in ("stale", "fail", "error", "unexpected", "malformed",
+                                        "implausible", "no packet", "no sample", "odometry"))
+            log.log(logging.WARNING if bad else logging.INFO, "arm sensors: %s", ev)
             self._event("arms", ev)
         if a is None:
             return None
