@@ -499,9 +499,8 @@ class Daemon:
                 break
         if self.stop_reason:
             return False
-        # the mission clock starts when the mode command goes out: MAVSDK's start() returns
-        # only once a heartbeat shows OFFBOARD (up to PX4's 1 s heartbeat period later, 0.7 s
-        # measured against the sim autopilot), PX4 switched on receipt
+        # the mission clock starts when the mode command goes out (PX4 switches on receipt),
+        # not when the mission loop's first tick comes after the mission folder is set up
         self._mission_t0 = self.clock()
         await link.start_offboard()
         return True
@@ -664,7 +663,12 @@ class Daemon:
                             log.warning("t=%.2f %s (logged once)", t, msg)
                             self._event("safety", msg)
                     c0 = self.clock()
-                    await link.set_setpoint(v.setpoint)
+                    try:
+                        await link.set_setpoint(v.setpoint)
+                    except LinkError as e:   # MAVSDK still re-sends the previous one
+                        if "send" not in logged:
+                            logged.add("send")
+                            log.error("t=%.2f %s (logged once)", t, e)
                     self.stats.send_s.append(self.clock() - c0)
                 files.add_row(t, odom.pos_enu_m, yaw_from_quat(odom.q_wb), res, None)
                 if d.progress_every_s and t >= next_progress:

@@ -191,7 +191,6 @@ class MavlinkLink:
         self.telemetry = None
         self.offboard = None
         self.action = None
-        self._tasks: list[asyncio.Task] = []
         self._subs: list = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self._mode_listeners: list[ModeListener] = []
@@ -388,10 +387,13 @@ class MavlinkLink:
 
         gz = self.ground_z_ned_m if self.ground_z_ned_m is not None else 0.0
         px = setpoint_to_px4(sp, gz, self.mc_yaw_p)
-        self.offboard._plugin.set_position_velocity_acceleration_ned(
-            PositionNedYaw(*px.pos_ned_m, px.yaw_ned_deg),
-            VelocityNedYaw(*px.vel_ned_m_s, px.yaw_ned_deg),
-            AccelerationNed(*px.acc_ned_m_s2))
+        try:
+            self.offboard._plugin.set_position_velocity_acceleration_ned(
+                PositionNedYaw(*px.pos_ned_m, px.yaw_ned_deg),
+                VelocityNedYaw(*px.vel_ned_m_s, px.yaw_ned_deg),
+                AccelerationNed(*px.acc_ned_m_s2))
+        except Exception as e:   # OffboardError and friends: one line up
+            raise LinkError(f"setpoint not sent: {e}") from None
 
     async def start_offboard(self) -> None:
         try:
@@ -459,11 +461,6 @@ class MavlinkLink:
             with contextlib.suppress(Exception):
                 getattr(plugin, "un" + sub)(handle)
         self._subs.clear()
-        for t in self._tasks:
-            t.cancel()
-        for t in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await t
         self._release()
 
 

@@ -1,0 +1,256 @@
+"""End to end over UDP loopback: the daemon process flies against the sim autopilot process.
+
+These are real-time runs, each a few tens of seconds: the box mission (at 1x, as the README's
+``snamd demo`` flies it; about 75 s) must close its loop and match the lock-step
+``snamd sim``, and every fault of issue 4 (the sim at 3x: MAVSDK's timers are wall-clock)
+must end in the safe reaction with the map intact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from snamd.demo import DemoRun
+from snamd.map_writer import read_ply_points
+
+SPEED = 3.0
+
+
+def _wait_line(run: DemoRun, pattern: str, timeout_s: float = 60.0) -> re.Match:
+    rx = re.compile(pattern)
+    t_end = time.monotonic() + timeout_s
+    seen = 0
+    while time.monotonic() < t_end:
+        lines = run.lines[seen:]
+        for line in lines:
+            m = rx.search(line)
+            if m:
+                return m
+        seen += len(lines)
+        if run.dm is not None and run.dm.poll() is not None:
+            break
+        time.sleep(0.05)
+    raise AssertionError(f"no line matching {pattern!r}; last lines:\n" +
+                         "\n".join(run.lines[-20:]))
+
+
+def _wait_mission_time(run: DemoRun, t_s: float, timeout_s: float = 90.0) -> None:
+    """Until the daemon's progress line reports mission time >= t_s."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        for line in run.lines[::-1]:
+            m = re.search(r"progress t=\s*([\d.]+) s", line)
+            if m and float(m.group(1)) >= t_s:
+                return
+        if run.dm is not None and run.dm.poll() is not None:
+            break
+        time.sleep(0.05)
+    raise AssertionError(f"mission time {t_s} s not reached; last lines:\n" +
+                         "\n".join(run.lines[-20:]))
+
+
+def _start(tmp_path: Path, name: str, max_time_s: float = 60.0, env=None,
+           world: str = "box", speed: float = SPEED, **over) -> DemoRun:
+    run = DemoRun(world, tmp_path / name, speed=speed, max_time_s=max_time_s, quiet=True,
+                  daemon_overrides={"progress_every_s": 1.0, **over}, env=env)
+    run.start()
+    return run
+
+
+def _metrics(run: DemoRun) -> dict:
+    return json.loads((run.out / "metrics.json").read_text())
+
+
+def _ap_status(run: DemoRun) -> dict:
+    reply = run.control("status")
+    assert reply.startswith("ok "), reply
+    return json.loads(reply[3:])
+
+
+def _finish(run: DemoRun, timeout_s: float = 90.0) -> int:
+    try:
+        return run.wait(timeout_s)
+    finally:
+        run.stop_autopilot()
+
+
+@pytest.fixture(scope="module")
+def box_demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("e2e") / "box"
+    run = DemoRun("box", out, speed=1.0, quiet=True)
+    run.start()
+    rc = run.wait(300.0)
+    assert rc == 0, "\n".join(run.lines[-30:])
+    return run, run.finish()
+
+
+def test_demo_flies_box_closes_loop_and_matches_lockstep(box_demo, tmp_path):
+    from sim_bridge.worlds import load_world
+    from snamd.config import load_config
+    from snamd.sim_runner import run_sim
+
+    run, m = box_demo
+    for f in ("map.ply", "map.png", "trajectory.csv", "metrics.json", "log.txt",
+              "recording.mcap"):
+        assert (run.out / f).stat().st_size > 0, f
+    assert m["end_reason"] == "loop_closed" and m["loop_closed"]
+    ref = run_sim(load_world("box"), load_config(None), tmp_path / "sim", seed=0,
+                  write_png=False).metrics
+    box, ref_box = m["map"]["boxes"][0], ref["map"]["boxes"][0]
+    assert box["area_accuracy"] > 0.98, box
+    assert abs(box["area_accuracy"] - ref_box["area_accuracy"]) < 0.015
+    for a, b in zip(box["map_dims_m"], ref_box["map_dims_m"], strict=True):
+        assert abs(a - b) < 0.02
+    assert m["map"]["coverage"] > 0.97
+    assert m["map"]["precision"] > 0.99
+    assert abs(m["flight_time_s"] - ref["flight_time_s"]) < 0.15 * ref["flight_time_s"]
+    assert m["contact_latency_s"] is not None and 0.0 <= m["contact_latency_s"] < 0.2
+    # the ply on disk is what the daemon mapped
+    assert len(read_ply_points(run.out / "map.ply")) == m["daemon"]["map_points"]
+    assert m["daemon"]["end_action"] == "hold"
+
+
+def test_autopilot_silent_3s_holds_and_keeps_the_map(tmp_path):
+    run = _start(tmp_path, "silent")
+    try:
+        _wait_mission_time(run, 12.0)
+        assert run.control("silence 3").startswith("ok")
+        rc = run.wait(60.0)
+    finally:
+        run.stop_autopilot()
+    assert rc == 0
+    m = _metrics(run)
+    assert m["end_reason"] == "fault" and "stale" in m["end"], m["end"]
+    assert m["end_action"] == "hold"
+    # the daemon commanded Hold; the silent autopilot still listened and obeyed
+    log = (run.simdir / "autopilot.log").read_text()
+    assert re.search(r"OFFBOARD -> AUTO.LOITER", log), log[-2000:]
+    assert len(read_ply_points(run.out / "map.ply")) == m["map_points"] > 0
+    assert sum("odometry stale" in line for line in run.lines) == 1
+
+
+def test_pilot_switch_to_position_mode_stops_commanding(tmp_path):
+    run = _start(tmp_path, "pilot")
+    try:
+        _wait_mission_time(run, 10.0)
+        assert run.control("mode posctl").startswith("ok")
+        rc = run.wait(60.0)
+        status = _ap_status(run) if run.ap.poll() is None else None
+    finally:
+        run.stop_autopilot()
+    assert rc == 0
+    m = _metrics(run)
+    assert m["end_reason"] == "stopped" and "posctl" in m["end"], m["end"]
+    assert m["end_action"] == "none"        # snamd did not take the vehicle back
+    if status is not None:
+        assert "POSCTL" in json.dumps(status)
+    log = (run.simdir / "autopilot.log").read_text()
+    assert "-> AUTO.LOITER (commanded)" not in log.split("POSCTL")[-1]
+    assert len(read_ply_points(run.out / "map.ply")) == m["map_points"]
+
+
+def test_nan_odometry_burst_is_ridden_out_and_logged_once(tmp_path):
+    run = _start(tmp_path, "nan", max_time_s=18.0)
+    try:
+        _wait_mission_time(run, 8.0)
+        assert run.control("nan 0.15").startswith("ok")   # 50 ms wall at 3x
+        rc = run.wait(60.0)
+    finally:
+        run.stop_autopilot()
+    assert rc == 0
+    m = _metrics(run)
+    assert m["end_reason"] == "max_time", m["end"]          # the mission went on
+    assert sum("non-finite odometry" in line for line in run.lines) == 1
+    assert any("odometry finite again" in line for line in run.lines)
+
+
+def test_long_nan_odometry_holds(tmp_path):
+    run = _start(tmp_path, "nanlong")
+    try:
+        _wait_mission_time(run, 8.0)
+        assert run.control("nan 3").startswith("ok")
+        rc = run.wait(60.0)
+    finally:
+        run.stop_autopilot()
+    assert rc == 0
+    m = _metrics(run)
+    assert m["end_reason"] == "fault" and "non-finite" in m["end"], m["end"]
+    assert m["end_action"] == "hold"
+
+
+def test_sigterm_mid_mission_holds_flushes_and_exits_0(tmp_path):
+    run = _start(tmp_path, "term")
+    try:
+        _wait_mission_time(run, 15.0)
+        run.dm.send_signal(signal.SIGTERM)
+        rc = run.wait(30.0)
+        status = _ap_status(run) if run.ap.poll() is None else None
+    finally:
+        run.stop_autopilot()
+    assert rc == 0
+    m = _metrics(run)
+    assert m["end_reason"] == "stopped" and "SIGTERM" in m["end"]
+    assert m["end_action"] == "hold"
+    pts = read_ply_points(run.out / "map.ply")
+    # complete up to that moment: every point the core produced, including the held-back
+    # face ends released at the stop
+    assert len(pts) == m["map_points"] > 0
+    if status is not None:
+        assert "LOITER" in json.dumps(status)
+
+
+def test_blocked_loop_leaves_offboard_and_systemd_pings_stop(tmp_path):
+    sock_path = tmp_path / "notify.sock"
+    rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    rx.bind(str(sock_path))
+    rx.settimeout(0.2)
+    got: list[tuple[float, str]] = []
+    stop = threading.Event()
+
+    def listen():
+        while not stop.is_set():
+            try:
+                data = rx.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            got.append((time.monotonic(), data.decode()))
+
+    th = threading.Thread(target=listen, daemon=True)
+    th.start()
+    env = {"SNAMD_FAULT_INJECT": "1", "NOTIFY_SOCKET": str(sock_path),
+           "WATCHDOG_USEC": "400000"}
+    run = _start(tmp_path, "block", env=env)
+    try:
+        run_env_pid = None
+        _wait_mission_time(run, 8.0)
+        run_env_pid = run.dm.pid
+        os.kill(run_env_pid, signal.SIGUSR1)
+        t_block = time.monotonic()
+        rc = run.wait(60.0)
+    finally:
+        run.stop_autopilot()
+        stop.set()
+        th.join(timeout=2)
+        rx.close()
+    assert rc == 0
+    m = _metrics(run)
+    assert m["end_reason"] == "fault" and "stalled" in m["end"], m["end"]
+    log = (run.simdir / "autopilot.log").read_text()
+    assert "OFFBOARD -> AUTO.LOITER" in log
+    msgs = [t for _, t in got]
+    assert any("READY=1" in t for t in msgs)
+    pings = [t for t, msg in got if "WATCHDOG=1" in msg]
+    assert len(pings) > 5
+    # no ping while the loop was blocked (0.5 s from t_block)
+    assert not [t for t in pings if t_block + 0.25 < t < t_block + 0.45]
