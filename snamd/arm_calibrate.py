@@ -238,3 +238,61 @@ def cmd_calibrate_arms(args: argparse.Namespace,
         return fail(str(e), 1)
     print(f"wrote vehicle.arm_neutral_deg to {args.config} (comments in the file are not kept)")
     return 0
+
+
+def calibrate_arms_over_mavlink(args: argparse.Namespace) -> int:
+    """``snamd calibrate-arms``: the body attitude comes from PX4 over MAVLink.
+
+    Connects as the daemon does (``daemon.connection`` or ``--connection``), refuses while
+    the vehicle is armed or in the air, and runs :func:`cmd_calibrate_arms` on a worker
+    thread with the newest PX4 attitude and body-rate norm as the attitude provider.
+    """
+    import asyncio
+
+    import numpy as np
+
+    from .daemon_config import load_daemon_config
+    from .frames import quat_ned_frd_to_enu_flu
+    from .mavlink_io import Landed, LinkError, MavlinkLink
+
+    def fail(msg: str, code: int) -> int:
+        print(f"snamd: error: {msg}", file=sys.stderr)
+        return code
+
+    try:
+        fc = load_daemon_config(args.config)
+    except ConfigError as e:
+        return fail(str(e), 2)
+    if fc.arms.source == "none":
+        return fail(f"{args.config}: arms.source is none: no arm sensors to calibrate", 2)
+    url = getattr(args, "connection", None) or fc.daemon.connection
+
+    async def run() -> int:
+        link = MavlinkLink(url, rate_hz=fc.daemon.telemetry_rate_hz)
+        try:
+            await link.connect(fc.daemon.connect_timeout_s)
+            await link.start_telemetry()
+            t_end = time.monotonic() + 10.0
+            while link.tel.q_ned_frd is None or link.tel.landed == Landed.UNKNOWN:
+                if time.monotonic() > t_end:
+                    return fail("no attitude / landed state from PX4 within 10 s", 1)
+                await asyncio.sleep(0.05)
+            if link.tel.armed or link.tel.landed != Landed.ON_GROUND:
+                return fail("calibrate the arms on the ground, disarmed "
+                            f"(armed: {link.tel.armed}, {link.tel.landed.value})", 1)
+
+            def attitude() -> AttitudeSample | None:
+                q, rates = link.tel.q_ned_frd, link.tel.rates_frd_rad_s
+                if q is None or link.odometry_age_s() > 0.5 or \
+                        not all(math.isfinite(v) for v in (*q, *rates)):
+                    return None
+                q_wb = tuple(float(v) for v in quat_ned_frd_to_enu_flu(np.asarray(q)))
+                return q_wb, float(np.linalg.norm(rates))
+
+            return await asyncio.to_thread(cmd_calibrate_arms, args, attitude)
+        except LinkError as e:
+            return fail(str(e), 1)
+        finally:
+            await link.close()
+
+    return asyncio.run(run())

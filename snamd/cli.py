@@ -117,6 +117,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from .arm_calibrate import calibrate_arms_over_mavlink
+
+    if not 0.5 <= args.duration <= 60.0:
+        return _fail(f"--duration: {args.duration:g} is out of range [0.5, 60] seconds")
+    return calibrate_arms_over_mavlink(args)
+
+
 def load_config_for_demo(path: str, profile: str | None) -> None:
     """Validate a user config before two processes are started on it."""
     from .daemon_config import load_daemon_config
@@ -155,6 +163,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the (single) mission here instead of STATE_DIRECTORY/missions")
     r.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     r.set_defaults(func=cmd_run)
+
+    c = sub.add_parser("calibrate-arms", help="on the ground: measure the arms' neutral "
+                                              "angles and write them into the config")
+    c.add_argument("--config", required=True, help="daemon YAML config (rewritten in place)")
+    c.add_argument("--duration", type=float, default=3.0, help="still period, s")
+    c.add_argument("--connection", default=None, help="MAVLink URL (default: the config's)")
+    c.add_argument("--dry-run", action="store_true", help="print, do not write the config")
+    c.set_defaults(func=cmd_calibrate)
 
     from .replay import add_replay_arguments
 
