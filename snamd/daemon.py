@@ -82,6 +82,7 @@ class MissionFiles:
         self.points: list[np.ndarray] = []
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._map_error_logged = False
+        self.failed: str | None = None      # the first write error (the daemon holds)
         self._thread = threading.Thread(target=self._run, name="snamd-files", daemon=True)
         self._thread.start()
 
@@ -107,8 +108,9 @@ class MissionFiles:
             except MapWriteError as e:
                 if not self._map_error_logged:
                     self._map_error_logged = True
-                    log.error("map file: %s; the points stay in memory and the flight goes "
-                              "on", e)
+                    self.failed = f"map file: {e}"
+                    log.error("map file: %s; map.ply stays valid up to the last flushed "
+                              "points, the rest are kept in memory", e)
             except Exception as e:  # pragma: no cover - logged, the thread lives on
                 log.error("mission files: %s", e)
         for closer in (self.map.close, self.traj.close):
@@ -586,6 +588,7 @@ class Daemon:
         first_traversal_t = None
         next_progress = 0.0
         seen_offboard = False
+        ticks = 0
         self.stall_guard.reset()
         self.stats = LoopStats()          # the mission's own loop figures
         cpu0, wall0 = time.process_time(), self.clock()
@@ -625,6 +628,18 @@ class Daemon:
                 if self.stop_reason:
                     end_reason, end_why, action = EndReason.STOPPED, self.stop_reason, "hold"
                     break
+                # -- the mission's files: a map that cannot be written is no mission
+                if files.failed is None and self.recorder is not None and ticks % 25 == 0:
+                    for ev in self.recorder.drain_events():
+                        log.warning("recorder: %s", ev)
+                    err = self.recorder.stats.get("error")
+                    if err:
+                        files.failed = f"recording: {err}"
+                if files.failed is not None:
+                    end_reason, action = EndReason.FAULT, "hold"
+                    end_why = f"{files.failed}: Hold (the files are valid up to the failure)"
+                    break
+                ticks += 1
                 odom = link.odometry(self._core_t(min(tel.t_pos_s, now)))
                 why = watch.update(now, odom, link.odometry_age_s())
                 if why is not None:

@@ -75,19 +75,33 @@ def tilt_exceeded(q_wb, max_tilt_rad: float) -> tuple[bool, float, float]:
 
 
 class OdometryWatch:
-    """Tracks the time of the last valid odometry (finite, not older than the timeout)."""
+    """Tracks the time of the last valid odometry (finite, fresh, and changing).
+
+    A frozen estimator (a hung EKF, a stuck motion-capture bridge) keeps publishing the same
+    numbers with fresh timestamps; a live one never repeats a sample bit for bit (its noise
+    alone changes the last digits), so identical position, velocity and attitude for longer
+    than the timeout count as 'frozen'.
+    """
 
     def __init__(self, timeout_s: float):
         self.timeout_s = timeout_s
         self.t_valid: float | None = None
+        self._last_values: tuple | None = None
+        self._t_changed: float | None = None
 
     def update(self, t_s: float, odom: Odometry | None, age_s: float) -> str | None:
         """None while usable; else why not: 'stale' (the newest sample is older than the
-        timeout), 'non-finite' (only NaN/inf samples for longer than the timeout: a short
-        burst is ridden out by the core holding its last setpoint) or 'missing'."""
+        timeout), 'frozen' (the same sample for longer than the timeout), 'non-finite' (only
+        NaN/inf samples for longer than the timeout: a short burst is ridden out by the core
+        holding its last setpoint) or 'missing'."""
         if self.t_valid is None:
             self.t_valid = t_s
         if odom is not None and age_s <= self.timeout_s and odom.is_finite():
+            values = (odom.pos_enu_m, odom.vel_enu_m_s, odom.q_wb)
+            if values != self._last_values or self._t_changed is None:
+                self._last_values, self._t_changed = values, t_s
+            elif t_s - self._t_changed > self.timeout_s:
+                return "frozen"
             self.t_valid = t_s
             return None
         if odom is None:

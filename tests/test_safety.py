@@ -87,7 +87,7 @@ def test_tilt_ignores_yaw():
 
 
 def _odom(t, finite=True):
-    x = 0.0 if finite else math.nan
+    x = 1e-3 * t if finite else math.nan      # a live estimator's numbers keep changing
     return Odometry(t, (x, 0.0, 0.7), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), 0.0)
 
 
@@ -110,3 +110,17 @@ def test_odometry_watch_missing():
     w = OdometryWatch(0.2)
     assert w.update(0.0, None, math.inf) is None
     assert w.update(0.3, None, math.inf) == "missing"
+
+
+def test_odometry_watch_frozen_estimator():
+    w = OdometryWatch(0.2)
+    frozen = Odometry(0.0, (1.0, 2.0, 0.7), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), 0.0)
+    for k in range(11):            # the same numbers with fresh timestamps: 0.2 s is fine
+        assert w.update(0.02 * k, frozen, 0.01) is None
+    assert w.update(0.24, frozen, 0.01) == "frozen"
+    # a live estimator's noise changes the numbers: never frozen
+    w = OdometryWatch(0.2)
+    for k in range(100):
+        o = Odometry(0.02 * k, (1.0 + 1e-9 * k, 2.0, 0.7), (0.0, 0.0, 0.0),
+                     (1.0, 0.0, 0.0, 0.0), 0.0)
+        assert w.update(0.02 * k, o, 0.01) is None
