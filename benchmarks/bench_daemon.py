@@ -12,7 +12,10 @@ default) and prints the daemon's own loop figures from its metrics.json:
 
 Targets (issue 4): p99 jitter <= 2 ms, CPU <= 15 % of one core. This machine has 2 cores
 and runs the simulated autopilot (physics + MAVLink) beside the daemon; the figures are
-what was measured, loaded or not, so run it on a quiet machine.
+what was measured, loaded or not, so run it on a quiet machine. To separate the daemon's
+own jitter from the machine's, a bare timer loop (50 Hz ``time.sleep`` to absolute
+deadlines, nothing else) is measured for 20 s just before each run: on a virtual machine
+whose host deschedules its vCPUs, that baseline alone can exceed the target.
 
     .venv/bin/python benchmarks/bench_daemon.py [--duration 60] [--world box] [--runs 1]
 """
@@ -30,6 +33,25 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from snamd.demo import DemoRun  # noqa: E402
 
 
+def timer_baseline(seconds: float = 20.0, period_s: float = 0.02) -> dict[str, float]:
+    """Lateness of a bare 50 Hz sleep-until loop: the machine's own scheduling jitter."""
+    import time
+
+    import numpy as np
+
+    late = []
+    t0 = time.monotonic()
+    for k in range(1, int(seconds / period_s)):
+        target = t0 + k * period_s
+        d = target - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+        late.append(time.monotonic() - target)
+    a = np.abs(np.asarray(late)) * 1e3
+    return {"base_p50_ms": float(np.percentile(a, 50)),
+            "base_p99_ms": float(np.percentile(a, 99)), "base_max_ms": float(a.max())}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=60.0, help="mission seconds")
@@ -39,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     rows = []
     for i in range(a.runs):
+        base = timer_baseline()
         with tempfile.TemporaryDirectory() as tmp:
             run = DemoRun(a.world, Path(tmp) / "bench", speed=1.0, max_time_s=a.duration,
                           quiet=True)
@@ -52,9 +75,13 @@ def main(argv: list[str] | None = None) -> int:
             loop = m["loop"]
             loop["flight_time_s"] = m["flight_time_s"]
             loop["end_reason"] = m["end_reason"]
+            loop.update(base)
             rows.append(loop)
     print(f"bench_daemon: {a.world}, {a.duration:g} s missions at 1x, {a.runs} run(s)")
-    keys = [("flight_time_s", "mission time, s", "{:.1f}"), ("ticks", "ticks", "{:d}"),
+    keys = [("base_p50_ms", "bare timer loop jitter p50, ms (the machine)", "{:.2f}"),
+            ("base_p99_ms", "bare timer loop jitter p99, ms (the machine)", "{:.2f}"),
+            ("base_max_ms", "bare timer loop jitter max, ms (the machine)", "{:.2f}"),
+            ("flight_time_s", "mission time, s", "{:.1f}"), ("ticks", "ticks", "{:d}"),
             ("jitter_p50_ms", "jitter p50, ms", "{:.2f}"),
             ("jitter_p99_ms", "jitter p99, ms (target <= 2)", "{:.2f}"),
             ("jitter_max_ms", "jitter max, ms", "{:.2f}"),
@@ -62,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
             ("core_step_p50_ms", "core step p50, ms", "{:.3f}"),
             ("core_step_p99_ms", "core step p99, ms", "{:.3f}"),
             ("setpoint_send_p99_ms", "setpoint hand-off p99, ms", "{:.3f}"),
+            ("gc_collections", "garbage collections in the mission", "{:d}"),
+            ("gc_pause_max_ms", "longest collection, ms", "{:.2f}"),
             ("cpu_share_of_one_core", "daemon CPU, share of one core (target <= 0.15)",
              "{:.3f}"),
             ("end_reason", "end reason", "{}")]

@@ -36,6 +36,7 @@ import asyncio
 import contextlib
 import dataclasses
 import datetime as _dt
+import gc
 import logging
 import logging.handlers
 import math
@@ -138,9 +139,33 @@ class LoopStats:
         self.send_s: list[float] = []
         self.overruns = 0
         self.cpu_share: float | None = None
+        self.gc_s: list[float] = []
+        self.gc_t_s: list[float] = []
+        self._gc_t0 = 0.0
+        self.tick_t_s: list[float] = []
 
-    def add(self, late_s: float, period_s: float) -> None:
+    def write_trace(self, path: Path) -> None:
+        """Per-tick timing (bench_daemon: SNAMD_LOOP_TRACE=1 writes loop_trace.csv)."""
+        with path.open("w") as f:
+            f.write("t_s,late_ms,step_ms,send_ms\n")
+            for i, (t, late) in enumerate(zip(self.tick_t_s, self.late_s, strict=False)):
+                st = self.step_s[i] * 1e3 if i < len(self.step_s) else float("nan")
+                se = self.send_s[i] * 1e3 if i < len(self.send_s) else float("nan")
+                f.write(f"{t:.4f},{late * 1e3:.3f},{st:.3f},{se:.3f}\n")
+            for t, g in zip(self.gc_t_s, self.gc_s, strict=False):
+                f.write(f"# gc {t:.4f} {g * 1e3:.3f}\n")
+
+    def gc_callback(self, phase: str, info: dict) -> None:
+        """gc.callbacks hook: how long each collection paused the process."""
+        if phase == "start":
+            self._gc_t0 = time.perf_counter()
+        else:
+            self.gc_s.append(time.perf_counter() - self._gc_t0)
+            self.gc_t_s.append(time.monotonic())
+
+    def add(self, late_s: float, period_s: float, now_s: float = 0.0) -> None:
         self.late_s.append(late_s)
+        self.tick_t_s.append(now_s)
         if late_s > period_s:
             self.overruns += 1
 
@@ -158,6 +183,7 @@ class LoopStats:
             return {"ticks": 0}
         return {"ticks": len(self.late_s), **self._pct(self.late_s, "jitter"),
                 **self._pct(self.step_s, "core_step"), **self._pct(self.send_s, "setpoint_send"),
+                "gc_collections": len(self.gc_s), **self._pct(self.gc_s, "gc_pause"),
                 "overruns": self.overruns, "cpu_share_of_one_core": self.cpu_share}
 
 
@@ -245,7 +271,11 @@ class Daemon:
 
     # ------------------------------------------------------------------ time
     def _core_t(self, mono_s: float) -> float:
-        return (mono_s - self.t0) * self.scale
+        """Core time: mission seconds (x time_scale) on a 1 ms grid. The grid costs at most
+        0.5 ms of timing error (2.5 % of a tick) and makes the ticks' dt repeat, so the
+        controllers' exact discretisations (snamd/control.py) come from their cache instead of
+        a matrix exponential on every jittered tick."""
+        return round((mono_s - self.t0) * self.scale * 1000.0) / 1000.0
 
     async def _ticks(self):
         """Yield once per control period, scheduled on t0 + k*period (no drift)."""
@@ -263,7 +293,7 @@ class Daemon:
             if late > 2 * period:
                 # a stall: resynchronise instead of firing a burst of catch-up ticks
                 k = int((now - start) / period)
-            self.stats.add(late, period)
+            self.stats.add(late, period, now)
             if self._block_next_s:
                 b, self._block_next_s = self._block_next_s, 0.0
                 time.sleep(b)  # fault injection only (SNAMD_FAULT_INJECT=1, SIGUSR1)
@@ -591,6 +621,13 @@ class Daemon:
         ticks = 0
         self.stall_guard.reset()
         self.stats = LoopStats()          # the mission's own loop figures
+        gc.callbacks[:] = [cb for cb in gc.callbacks if getattr(cb, "__self__", None) is None
+                           or not isinstance(cb.__self__, LoopStats)]
+        gc.callbacks.append(self.stats.gc_callback)
+        # everything allocated so far (modules, MAVSDK, the core's set-up) is long-lived:
+        # keep it out of the collector's full passes, which otherwise stall the loop
+        gc.collect()
+        gc.freeze()
         cpu0, wall0 = time.process_time(), self.clock()
         self.t0 = self._mission_t0 if self._mission_t0 is not None else self.clock()
         self._mission_t0 = None
@@ -721,6 +758,8 @@ class Daemon:
                 self.recorder.close()
             self._write_metrics(folder, core, files, cfg, end_reason, end_why, t, events,
                                 first_traversal_t, action)
+            if os.environ.get("SNAMD_LOOP_TRACE") == "1":
+                self.stats.write_trace(folder / "loop_trace.csv")
             title = f"snamd {self.d.mode} - profile {cfg.profile} - {end_reason.value}"
             await self._off_loop(write_plot, folder / "map.png", files.traj,
                                  files.all_points(), None, title)

@@ -217,6 +217,8 @@ class MavlinkLink:
             self._release()  # its threads and the listening port go with it
             raise LinkError(f"no autopilot heard on {self.url} within {timeout_s:g} s")
         self._system = system
+        from mavsdk.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
+        self._sp_types = (PositionNedYaw, VelocityNedYaw, AccelerationNed)
         self.telemetry = TelemetryAsync(system)
         self.offboard = OffboardAsync(system)
         self.action = ActionAsync(system)
@@ -383,10 +385,9 @@ class MavlinkLink:
         the call only packs the message and hands it to the UDP/serial socket (tens of
         microseconds, measured by bench_daemon as ``setpoint_send``), while the executor
         round trip cost a thread hand-off per tick."""
-        from mavsdk.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
-
         gz = self.ground_z_ned_m if self.ground_z_ned_m is not None else 0.0
         px = setpoint_to_px4(sp, gz, self.mc_yaw_p)
+        PositionNedYaw, VelocityNedYaw, AccelerationNed = self._sp_types  # noqa: N806
         try:
             self.offboard._plugin.set_position_velocity_acceleration_ned(
                 PositionNedYaw(*px.pos_ned_m, px.yaw_ned_deg),
