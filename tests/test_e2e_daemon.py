@@ -13,6 +13,8 @@ import os
 import re
 import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -85,12 +87,19 @@ def _finish(run: DemoRun, timeout_s: float = 90.0) -> int:
 
 @pytest.fixture(scope="module")
 def box_demo(tmp_path_factory):
-    out = tmp_path_factory.mktemp("e2e") / "box"
-    run = DemoRun("box", out, speed=1.0, quiet=True)
-    run.start()
-    rc = run.wait(300.0)
-    assert rc == 0, "\n".join(run.lines[-30:])
-    return run, run.finish()
+    """The Docker image's own command (its CMD, /data mapped to a temporary folder), run
+    directly with this venv's snamd: no Docker engine runs on these machines."""
+    tmp = tmp_path_factory.mktemp("e2e")
+    text = (Path(__file__).resolve().parents[1] / "Dockerfile").read_text()
+    cmd = json.loads(re.search(r"^CMD\s+(\[.*\])\s*$", text, re.M).group(1))
+    assert cmd[:2] == ["snamd", "demo"]
+    argv = [str(Path(sys.executable).parent / "snamd")] + \
+        [a.replace("/data", str(tmp)) for a in cmd[1:]]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=400, cwd=tmp)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    out = Path(argv[argv.index("--out") + 1])
+    assert "loop closed" in r.stdout and str(out) in r.stdout
+    return out, json.loads((out / "metrics.json").read_text())
 
 
 def test_demo_flies_box_closes_loop_and_matches_lockstep(box_demo, tmp_path):
@@ -98,10 +107,10 @@ def test_demo_flies_box_closes_loop_and_matches_lockstep(box_demo, tmp_path):
     from snamd.config import load_config
     from snamd.sim_runner import run_sim
 
-    run, m = box_demo
+    out, m = box_demo
     for f in ("map.ply", "map.png", "trajectory.csv", "metrics.json", "log.txt",
               "recording.mcap"):
-        assert (run.out / f).stat().st_size > 0, f
+        assert (out / f).stat().st_size > 0, f
     assert m["end_reason"] == "loop_closed" and m["loop_closed"]
     ref = run_sim(load_world("box"), load_config(None), tmp_path / "sim", seed=0,
                   write_png=False).metrics
@@ -115,7 +124,7 @@ def test_demo_flies_box_closes_loop_and_matches_lockstep(box_demo, tmp_path):
     assert abs(m["flight_time_s"] - ref["flight_time_s"]) < 0.15 * ref["flight_time_s"]
     assert m["contact_latency_s"] is not None and 0.0 <= m["contact_latency_s"] < 0.2
     # the ply on disk is what the daemon mapped
-    assert len(read_ply_points(run.out / "map.ply")) == m["daemon"]["map_points"]
+    assert len(read_ply_points(out / "map.ply")) == m["daemon"]["map_points"]
     assert m["daemon"]["end_action"] == "hold"
 
 
@@ -254,3 +263,12 @@ def test_blocked_loop_leaves_offboard_and_systemd_pings_stop(tmp_path):
     assert len(pings) > 5
     # no ping while the loop was blocked (0.5 s from t_block)
     assert not [t for t in pings if t_block + 0.25 < t < t_block + 0.45]
+
+
+def test_replay_of_the_demo_flight_reproduces_its_map_byte_for_byte(box_demo, tmp_path):
+    out, _ = box_demo
+    r = subprocess.run([sys.executable, "-m", "snamd.cli", "replay",
+                        str(out / "recording.mcap"), "--out", str(tmp_path / "replay"),
+                        "--quiet"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert (tmp_path / "replay" / "map.ply").read_bytes() == (out / "map.ply").read_bytes()
