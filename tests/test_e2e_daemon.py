@@ -9,6 +9,7 @@ must end in the safe reaction with the map intact.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import signal
@@ -272,3 +273,52 @@ def test_replay_of_the_demo_flight_reproduces_its_map_byte_for_byte(box_demo, tm
                         "--quiet"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert (tmp_path / "replay" / "map.ply").read_bytes() == (out / "map.ply").read_bytes()
+
+
+def test_drone_mode_never_arms_and_starts_on_the_pilots_offboard_switch(tmp_path):
+    """Drone mode: snamd waits; the pilot (a ground station here) arms, takes off and
+    switches to OFFBOARD, which PX4 accepts because snamd streams hold-here setpoints once
+    the vehicle is in the air; the pilot's switch to Position mode ends the mission."""
+    from pymavlink import mavutil
+
+    run = _start(tmp_path, "drone", speed=1.0, mode="drone", missions=1)
+    bind = int(run.ap_cmd[run.ap_cmd.index("--bind") + 1].rsplit(":", 1)[1])
+    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{bind}", source_system=255,
+                                     source_component=190)
+    mav = mavutil.mavlink
+
+    def command(cmd, *params):
+        p = list(params) + [0.0] * (7 - len(params))
+        gcs.mav.command_long_send(1, 1, cmd, 0, *p)
+
+    def wait_status(pred, what, timeout_s=30.0):
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            st = _ap_status(run)
+            if pred(st):
+                return st
+            time.sleep(0.2)
+        raise AssertionError(f"autopilot never {what}: {st}")
+
+    try:
+        _wait_line(run, r"waiting for the pilot", 30)
+        time.sleep(3.0)
+        assert _ap_status(run)["armed"] is False            # snamd never arms by itself
+        command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        wait_status(lambda s: s["armed"], "armed")
+        command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 0.7)
+        wait_status(lambda s: s["height_m"] > 0.6, "took off")
+        _wait_line(run, r"streaming hold-here setpoints", 20)
+        time.sleep(1.5)                                     # PX4: > 1 s of stream
+        command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+        _wait_line(run, r"mission started", 20)
+        _wait_mission_time(run, 6.0)
+        assert run.control("mode posctl").startswith("ok")
+        rc = run.wait(60.0)
+    finally:
+        run.stop_autopilot()
+        gcs.close()
+    assert rc == 0
+    m = _metrics(run)
+    assert m["mode"] == "drone" and m["end_reason"] == "stopped", m["end"]
+    assert m["end_action"] == "none"
