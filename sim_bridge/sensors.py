@@ -26,21 +26,13 @@ import math
 import numpy as np
 
 from snamd.config import VehicleConfig
+from snamd.frames import quat_multiply_tuple
 from snamd.types import ArmAngles, Odometry
 
 from .physics import TrueState
 from .sim_config import PhysicsConfig, SensorConfig
 
 _EPS_T = 1e-9
-
-
-def _qmul(a, b) -> tuple[float, float, float, float]:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw)
 
 
 def _qsmall(rx: float, ry: float, rz: float) -> tuple[float, float, float, float]:
@@ -131,7 +123,8 @@ class Sensors:
                self.height_m)
         vel = (float(state.vel_xy_m_s[0]) + sv * e[2], float(state.vel_xy_m_s[1]) + sv * e[3],
                0.0)
-        q = _qmul(_qmul(_qsmall(0.0, 0.0, self._sig_yaw * e[4]), tuple(q_wb)),
+        qm = quat_multiply_tuple
+        q = qm(qm(_qsmall(0.0, 0.0, self._sig_yaw * e[4]), tuple(q_wb)),
                   _qsmall(self._sig_tilt * e[5], self._sig_tilt * e[6], 0.0))
         n = math.sqrt(sum(c * c for c in q))
         q = tuple(c / n for c in q)

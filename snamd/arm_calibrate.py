@@ -185,6 +185,25 @@ def write_neutral_to_config(path: str | Path, neutral_deg: Sequence[float]) -> N
         log.debug("%s: directory fsync failed: %s", directory, e)
 
 
+def fail(msg: str, code: int) -> int:
+    """One-line error on stderr, as every snamd command reports them; the exit code."""
+    print(f"snamd: error: {msg}", file=sys.stderr)
+    return code
+
+
+def _load_for_calibration(args: argparse.Namespace):
+    """The daemon config with arm sensors to calibrate, or the exit code (2) why not."""
+    from .daemon_config import load_daemon_config
+
+    try:
+        cfg = load_daemon_config(args.config)
+    except ConfigError as e:
+        return fail(str(e), 2)
+    if cfg.arms.source == "none":
+        return fail(f"{args.config}: arms.source is none: no arm sensors to calibrate", 2)
+    return cfg
+
+
 def cmd_calibrate_arms(args: argparse.Namespace,
                        attitude_provider: Callable[[], AttitudeSample | None]) -> int:
     """``snamd calibrate-arms --config FILE [--duration S] [--dry-run]``.
@@ -193,20 +212,12 @@ def cmd_calibrate_arms(args: argparse.Namespace,
     prints the table and writes ``vehicle.arm_neutral_deg`` back (unless ``--dry-run``).
     Exit 0 done, 1 refused (the reason printed), 2 bad configuration.
     """
-    from .daemon_config import load_daemon_config
     from .imu_arms import make_arm_source
 
-    def fail(msg: str, code: int) -> int:
-        print(f"snamd: error: {msg}", file=sys.stderr)
-        return code
-
-    try:
-        cfg = load_daemon_config(args.config)
-    except ConfigError as e:
-        return fail(str(e), 2)
+    cfg = _load_for_calibration(args)
+    if isinstance(cfg, int):
+        return cfg
     veh = cfg.snam.vehicle
-    if cfg.arms.source == "none":
-        return fail(f"{args.config}: arms.source is none: no arm sensors to calibrate", 2)
     n = len(veh.arm_azimuth_deg)
     src = make_arm_source(cfg.arms, n, neutral_deg=veh.arm_neutral_deg,
                           range_deg=veh.arm_range_deg)
@@ -251,20 +262,12 @@ def calibrate_arms_over_mavlink(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from .daemon_config import load_daemon_config
     from .frames import quat_ned_frd_to_enu_flu
     from .mavlink_io import Landed, LinkError, MavlinkLink
 
-    def fail(msg: str, code: int) -> int:
-        print(f"snamd: error: {msg}", file=sys.stderr)
-        return code
-
-    try:
-        fc = load_daemon_config(args.config)
-    except ConfigError as e:
-        return fail(str(e), 2)
-    if fc.arms.source == "none":
-        return fail(f"{args.config}: arms.source is none: no arm sensors to calibrate", 2)
+    fc = _load_for_calibration(args)
+    if isinstance(fc, int):
+        return fc
     url = getattr(args, "connection", None) or fc.daemon.connection
 
     async def run() -> int:

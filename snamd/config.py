@@ -354,20 +354,25 @@ def read_yaml(path: str | Path, what: str = "config",
         raise error(f"{p}:{where} is not valid YAML") from None
 
 
+def read_config_mapping(path: str | Path) -> dict[str, Any]:
+    """A YAML config file as a mapping (an empty file is {}); one-line errors otherwise."""
+    data = read_yaml(path)
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return data
+
+
 def load_config(path: str | Path | None, profile: str | None = None) -> SnamConfig:
     """Load a YAML file (or just the profile when ``path`` is None)."""
     if path is None:
         return config_from_dict({}, profile)
-    p = Path(path)
-    data = read_yaml(p)
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{p}: expected a mapping at the top level")
+    data = read_config_mapping(path)
     try:
         return config_from_dict(data, profile)
     except ConfigError as e:
-        raise ConfigError(f"{p}: {e}") from None
+        raise ConfigError(f"{path}: {e}") from None
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:

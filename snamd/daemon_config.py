@@ -20,7 +20,7 @@ from .config import (
     choice,
     config_from_dict,
     num,
-    read_yaml,
+    read_config_mapping,
     seq,
 )
 
@@ -94,11 +94,7 @@ def load_daemon_config(path: str | Path | None,
                        profile: str | None = None) -> DaemonFileConfig:
     if path is None:
         return daemon_config_from_dict({}, profile)
-    data = read_yaml(path)
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping at the top level")
+    data = read_config_mapping(path)
     try:
         return daemon_config_from_dict(data, profile)
     except ConfigError as e:

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from .config import read_yaml
+from .config import read_config_mapping
 
 
 def free_udp_port() -> int:
@@ -104,9 +104,7 @@ class DemoRun:
         self.seed = seed
         self.max_time_s = max_time_s
         self.quiet = quiet
-        user = read_yaml(config) if config else None
-        if user is not None and not isinstance(user, dict):
-            raise ValueError(f"{config}: expected a mapping at the top level")
+        user = read_config_mapping(config) if config else None
         self.out.mkdir(parents=True, exist_ok=True)
         self.simdir = self.out / "sim"
         self.simdir.mkdir(exist_ok=True)

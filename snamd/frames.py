@@ -146,6 +146,18 @@ def quat_multiply(p: ArrayLike, q: ArrayLike) -> np.ndarray:
     )
 
 
+def quat_multiply_tuple(p, q) -> tuple[float, float, float, float]:
+    """Hamilton product p (x) q (q applied first) on plain tuples: the per-sample edges
+    (arm IMUs, simulated sensors) call it hundreds of times a second, where numpy's
+    per-call overhead is larger than the arithmetic. Same result as :func:`quat_multiply`."""
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return (pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw)
+
+
 def quat_conjugate(q: ArrayLike) -> np.ndarray:
     """(w, -x, -y, -z): the inverse rotation of a unit quaternion."""
     return _vec(q, 4) * np.array([1.0, -1.0, -1.0, -1.0])

@@ -76,6 +76,7 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
 
 from .config import ConfigError, build_dataclass, choice, num, seq
+from .frames import quat_multiply_tuple
 from .types import ArmAngles
 
 log = logging.getLogger(__name__)
@@ -204,14 +205,7 @@ def wrap_pi_closed(a: float) -> float:
     return r + 0.0
 
 
-def qmul(p: Sequence[float], q: Sequence[float]) -> Quat:
-    """Hamilton product p (x) q (q applied first)."""
-    pw, px, py, pz = p
-    qw, qx, qy, qz = q
-    return (pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw)
+qmul = quat_multiply_tuple   # Hamilton product on tuples (snamd.frames)
 
 
 def qconj(q: Sequence[float]) -> Quat:

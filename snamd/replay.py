@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import ConfigError, SnamConfig, config_from_dict, read_yaml
+from .config import ConfigError, SnamConfig, config_from_dict, read_config_mapping
 from .core import Core
 from .frames import yaw_from_quat
 from .map_writer import MapWriteError, PlyMapWriter
@@ -96,11 +96,7 @@ def replay_config(rec: Recording, profile: str | None = None,
     data: dict[str, Any] = {"vehicle": dict(rec.meta["config"].get("vehicle") or {})}
     if config_path is not None:
         p = Path(config_path)
-        user = read_yaml(p)
-        if user is None:
-            user = {}
-        if not isinstance(user, dict):
-            raise ConfigError(f"{p}: expected a mapping at the top level")
+        user = read_config_mapping(p)
         data = _merge(data, user)
     name = profile or data.get("profile") or own.profile
     try:
