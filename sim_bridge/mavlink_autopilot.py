@@ -65,6 +65,15 @@ command each, case-insensitive; the reply datagram to the sender is ``ok ...`` o
   SECONDS of sim time; incoming MAVLink is still processed.
 * ``nan SECONDS`` - NaN position/velocity in LOCAL_POSITION_NED and ODOMETRY (and
   local position reported unhealthy) for SECONDS of sim time.
+* ``freeze SECONDS`` - a hung estimator: LOCAL_POSITION_NED, ODOMETRY, ATTITUDE and
+  ATTITUDE_QUATERNION keep the position, velocity, attitude and yaw rate of the moment
+  of the command, bit for bit, with fresh timestamps, for SECONDS of sim time (the
+  vehicle itself flies on).
+* ``arm_dead ARM SECONDS`` - a dead arm IMU: NaN for arm ARM (0..3, or ``all``) in the
+  arm feed for SECONDS of sim time (the other arms and the packets stay valid).
+* ``arm_garbage SECONDS`` - a broken arm link: every arm-feed datagram is malformed for
+  SECONDS of sim time (cycling through a short datagram, a bad magic, a bad version and
+  an infinite angle), so no valid sample arrives.
 * ``mode NAME`` - a pilot's mode switch: posctl, altctl, manual, stabilized, acro,
   hold (= loiter), land. No offboard-stream check (there is none for these).
 * ``status`` - reply ``ok {json}``: sim time, mode, armed, landed state, pose, RTF.
@@ -388,6 +397,10 @@ class SimMavlinkAutopilot:
         self._silent_mav_until = -1.0
         self._silent_arms_until = -1.0
         self._nan_until = -1.0
+        self._freeze_until = -1.0
+        self._frozen: tuple | None = None          # the odometry being repeated
+        self._arm_dead_until = [-1.0] * N_ARMS
+        self._arm_garbage_until = -1.0
 
         # ---- streams: msg id -> [interval_s or None, next due sim time]
         fast = 1.0 / opts.stream_rate_hz
@@ -1092,6 +1105,34 @@ class SimMavlinkAutopilot:
                 self._nan_until = t + dur
                 log.warning("fault: NaN odometry for %.2f s sim (from %.2f)", dur, t)
                 return f"ok nan until {t + dur:.3f}"
+            if cmd == "freeze":
+                dur = seconds()
+                self._frozen = self._odom_ned_live()
+                self._freeze_until = t + dur
+                log.warning("fault: frozen odometry for %.2f s sim (from %.2f)", dur, t)
+                return f"ok freeze until {t + dur:.3f}"
+            if cmd == "arm_dead":
+                if len(args) != 2:
+                    raise ValueError("expected ARM (0..3 or all) and SECONDS")
+                which = args[0]
+                if which == "all":
+                    arms = list(range(N_ARMS))
+                elif which.isdigit() and int(which) < N_ARMS:
+                    arms = [int(which)]
+                else:
+                    raise ValueError(f"ARM {which!r} is not 0..{N_ARMS - 1} or all")
+                args = args[1:]
+                dur = seconds()
+                for i in arms:
+                    self._arm_dead_until[i] = t + dur
+                log.warning("fault: arm %s dead (NaN) for %.2f s sim (from %.2f)", which,
+                            dur, t)
+                return f"ok arm_dead {which} until {t + dur:.3f}"
+            if cmd == "arm_garbage":
+                dur = seconds()
+                self._arm_garbage_until = t + dur
+                log.warning("fault: malformed arm packets for %.2f s sim (from %.2f)", dur, t)
+                return f"ok arm_garbage until {t + dur:.3f}"
             if cmd == "mode":
                 if not args or args[0] not in PILOT_MODES:
                     return f"error mode: expected one of {', '.join(sorted(PILOT_MODES))}"
@@ -1108,7 +1149,8 @@ class SimMavlinkAutopilot:
                 return "ok stopping"
         except ValueError as e:
             return f"error {cmd}: {e}"
-        return f"error unknown command {cmd!r} (silence, nan, mode, status, stop)"
+        return (f"error unknown command {cmd!r} (silence, nan, freeze, arm_dead, arm_garbage, "
+                "mode, status, stop)")
 
     # ================================================================== send
     def _mav_silent(self) -> bool:
@@ -1130,7 +1172,10 @@ class SimMavlinkAutopilot:
     def _send_arms(self, t: float, angles: Sequence[float | None]) -> None:
         if self._arm_sock is None or t < self._silent_arms_until:
             return
+        angles = [None if t < self._arm_dead_until[i] else a for i, a in enumerate(angles)]
         pkt = encode_arm_packet(self._arm_seq, t, angles)
+        if t < self._arm_garbage_until:
+            pkt = _garble_arm_packet(pkt, self._arm_seq)
         self._arm_seq = (self._arm_seq + 1) % (1 << 32)
         try:
             self._arm_sock.sendto(pkt, self.opts.arm_feed)
@@ -1160,7 +1205,18 @@ class SimMavlinkAutopilot:
         return int(self.sim.t_s * 1000.0) & 0xFFFFFFFF
 
     def _odom_ned(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...], float]:
-        """(pos_ned, vel_ned, q_ned_frd, yaw_rate_enu) from the newest noisy sample."""
+        """(pos_ned, vel_ned, q_ned_frd, yaw_rate_enu) from the newest noisy sample (the
+        frozen one while ``freeze`` is active)."""
+        if self.sim.t_s < self._freeze_until and self._frozen is not None:
+            pos, vel, q, rate = self._frozen
+            if self._nan_active():
+                pos, vel = (math.nan,) * 3, (math.nan,) * 3
+            return pos, vel, q, rate
+        self._frozen = None
+        return self._odom_ned_live()
+
+    def _odom_ned_live(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...],
+                                      float]:
         o = self._latest_odom
         if o is None:
             st = self.sim.state()
@@ -1303,6 +1359,19 @@ class SimMavlinkAutopilot:
             os.replace(tmp, self._truth_dir / "truth.json")
         except OSError as e:
             self._warn_once("truth", f"cannot write truth files in {self._truth_dir}: {e}")
+
+
+def _garble_arm_packet(pkt: bytes, seq: int) -> bytes:
+    """A malformed variant of an arm-feed datagram (``arm_garbage``), by ``seq``: cut
+    short, a bad magic, an unsupported version, an infinite angle."""
+    kind = seq % 4
+    if kind == 0:
+        return pkt[:-3]
+    if kind == 1:
+        return b"XXXX" + pkt[4:]
+    if kind == 2:
+        return pkt[:4] + struct.pack("<H", 99) + pkt[6:]
+    return pkt[:20] + struct.pack("<f", math.inf) + pkt[24:]
 
 
 def _param_id(raw: Any) -> str:

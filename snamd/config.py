@@ -346,6 +346,8 @@ def read_yaml(path: str | Path, what: str = "config",
         text = p.read_text()
     except OSError as e:
         raise error(f"{p}: cannot read {what} ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:
+        raise error(f"{p}: is not a text file (byte {e.start} is not UTF-8)") from None
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as e:

@@ -57,7 +57,7 @@ from .core import Core
 from .daemon_config import DaemonFileConfig
 from .frames import wrap_2pi, yaw_from_quat
 from .map_writer import MapWriteError, PlyMapWriter
-from .mavlink_io import Landed, LinkError, MavlinkLink, Mode, StallGuard
+from .mavlink_io import Landed, LinkError, MavlinkLink, Mode, SampleClock, StallGuard
 from .mission_log import TrajectoryLog, write_metrics, write_plot
 from .safety import OdometryWatch, SetpointGuard, tilt_exceeded
 from .types import ArmAngles, EndReason, Setpoint, State
@@ -65,7 +65,8 @@ from .types import ArmAngles, EndReason, Setpoint, State
 log = logging.getLogger("snamd.daemon")
 
 SWITCH_INTERVAL_S = 0.0005
-OFFBOARD_CONFIRM_S = 3.0   # MAVSDK, too, gives PX4's heartbeats 3 s to show OFFBOARD
+OFFBOARD_CONFIRM_S = 3.0
+OFFBOARD_ATTEMPTS = 3   # MAVSDK, too, gives PX4's heartbeats 3 s to show OFFBOARD
 FAULT_INJECT_ENV = "SNAMD_FAULT_INJECT"   # "1": SIGUSR1 blocks the loop for 0.5 s (tests)
 
 
@@ -82,7 +83,7 @@ class MissionFiles:
         self.traj = TrajectoryLog(folder / "trajectory.csv")
         self.points: list[np.ndarray] = []
         self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._map_error_logged = False
+        self._traj_dead = False
         self.failed: str | None = None      # the first write error (the daemon holds)
         self._thread = threading.Thread(target=self._run, name="snamd-files", daemon=True)
         self._thread.start()
@@ -101,24 +102,31 @@ class MissionFiles:
             try:
                 if kind == "pts":
                     self.map.add_points(item)
-                elif kind == "row":
+                elif kind == "row" and not self._traj_dead:
                     self.traj.add(*item)
                 elif kind == "close":
                     break
                 self.map.maybe_flush()
             except MapWriteError as e:
-                if not self._map_error_logged:
-                    self._map_error_logged = True
-                    self.failed = f"map file: {e}"
-                    log.error("map file: %s; map.ply stays valid up to the last flushed "
-                              "points, the rest are kept in memory", e)
-            except Exception as e:  # pragma: no cover - logged, the thread lives on
-                log.error("mission files: %s", e)
+                self._fail(f"map file: {e}", "map.ply stays valid up to the last flushed "
+                           "points, the rest are kept in memory")
+            except OSError as e:       # trajectory.csv (disk full): once, then no more rows
+                self._traj_dead = True
+                self._fail(f"trajectory.csv: {e.strerror or e}", "no more rows are written")
+            except Exception as e:  # pragma: no cover - logged once, the thread lives on
+                self._fail(f"mission files: {e}", "")
         for closer in (self.map.close, self.traj.close):
             try:
                 closer()
             except Exception as e:
-                log.error("mission files: closing: %s", e)
+                if self.failed is None:
+                    log.error("mission files: closing: %s", e)
+
+    def _fail(self, what: str, consequence: str) -> None:
+        """The first write error is logged and makes the daemon hold; later ones are not."""
+        if self.failed is None:
+            self.failed = what
+            log.error("%s%s", what, f"; {consequence}" if consequence else "")
 
     def close(self) -> None:
         if self._thread.is_alive():
@@ -231,6 +239,9 @@ class Daemon:
         self._stall_logged = False
         self._block_next_s = 0.0
         self._mission_t0: float | None = None
+        self.sample_clock = SampleClock()
+        self._n_att_seen = -1
+        self._odom_t = 0.0
         self.missions_flown = 0
         self.last_mission_dir: Path | None = None
         self._log_listener: logging.handlers.QueueListener | None = None
@@ -276,6 +287,18 @@ class Daemon:
         controllers' exact discretisations (snamd/control.py) come from their cache instead of
         a matrix exponential on every jittered tick."""
         return round((mono_s - self.t0) * self.scale * 1000.0) / 1000.0
+
+    def _odometry_time(self, tel, now: float) -> float:
+        """Core time the newest odometry was taken: PX4's own timestamp mapped onto our clock
+        (mavlink_io.SampleClock) when it sends one, else its arrival."""
+        arrival = self._core_t(min(tel.t_pos_s, now))
+        if tel.t_att_px4_s is None:
+            return arrival
+        if tel.n_att != self._n_att_seen:
+            self._n_att_seen = tel.n_att
+            self._odom_t = self.sample_clock.update(tel.t_att_px4_s,
+                                                    self._core_t(min(tel.t_att_s, now)))
+        return self._odom_t
 
     async def _ticks(self):
         """Yield once per control period, scheduled on t0 + k*period (no drift)."""
@@ -337,12 +360,20 @@ class Daemon:
             root.propagate = True
 
     def _mission_log(self, folder: Path | None) -> None:
-        if self._file_handler is not None:
-            self._fanout.handlers.remove(self._file_handler)
-            self._file_handler.close()
-            self._file_handler = None
+        fh, self._file_handler = self._file_handler, None
+        if fh is not None:
+            with contextlib.suppress(ValueError):
+                self._fanout.handlers.remove(fh)
+            try:
+                fh.close()
+            except OSError as e:          # a full disk: the terminal/journal still has it
+                log.error("log.txt: %s", e)
         if folder is not None:
-            fh = logging.FileHandler(folder / "log.txt")
+            try:
+                fh = _MissionLogHandler(folder / "log.txt", self._fanout)
+            except OSError as e:
+                log.error("log.txt: cannot open (%s); logging to the terminal/journal only", e)
+                return
             fh.setFormatter(logging.Formatter(
                 "%(asctime)s %(levelname)-7s %(name)s: %(message)s"))
             self._file_handler = fh
@@ -521,21 +552,30 @@ class Daemon:
         sp = self._hold_here_setpoint()
         if sp is None:
             raise LinkError("no valid odometry to start offboard from")
-        # PX4 enters OFFBOARD only after a setpoint stream of > 2 Hz for > 1 s
+        # PX4 enters OFFBOARD only after a setpoint stream of > 2 Hz for > 1 s (of its own
+        # clock: simulated seconds in a simulation). A loaded machine can starve either
+        # process for a moment, so a refusal is retried after a longer stream.
         self._pre_setpoint = sp
-        t_end = self.clock() + 1.2 / self.scale
-        self.t0 = self.clock()
-        async for now in self._ticks():
-            await link.set_setpoint(sp)
-            if now >= t_end or self.stop_reason:
-                break
-        if self.stop_reason:
-            return False
-        # the mission clock starts when the mode command goes out (PX4 switches on receipt),
-        # not when the mission loop's first tick comes after the mission folder is set up
-        self._mission_t0 = self.clock()
-        await link.start_offboard()
-        return True
+        for attempt in range(1, OFFBOARD_ATTEMPTS + 1):
+            t_end = self.clock() + max(0.5, 1.5 * attempt / self.scale)
+            async for now in self._ticks():
+                await link.set_setpoint(sp)
+                if now >= t_end or self.stop_reason:
+                    break
+            if self.stop_reason:
+                return False
+            # the mission clock starts when the mode command goes out (PX4 switches on
+            # receipt), not when the mission loop's first tick comes after the folder is set up
+            self._mission_t0 = self.clock()
+            try:
+                await link.start_offboard()
+                return True
+            except LinkError as e:
+                if attempt == OFFBOARD_ATTEMPTS:
+                    raise
+                log.warning("%s; streaming longer and asking again (%d/%d)", e, attempt,
+                            OFFBOARD_ATTEMPTS)
+        return False
 
     async def _drone_start(self) -> bool:
         """Real drone: wait for the pilot. Streams a hold-here setpoint once airborne so PX4
@@ -631,6 +671,8 @@ class Daemon:
         cpu0, wall0 = time.process_time(), self.clock()
         self.t0 = self._mission_t0 if self._mission_t0 is not None else self.clock()
         self._mission_t0 = None
+        self.sample_clock = SampleClock()      # its offsets are in this mission's time base
+        self._n_att_seen = -1
         t = 0.0
         try:
             async for now in self._ticks():
@@ -668,7 +710,7 @@ class Daemon:
                 # -- the mission's files: a map that cannot be written is no mission
                 if files.failed is None and self.recorder is not None and ticks % 25 == 0:
                     for ev in self.recorder.drain_events():
-                        log.warning("recorder: %s", ev)
+                        log.debug("recorder: %s", ev)   # the recorder has logged it
                     err = self.recorder.stats.get("error")
                     if err:
                         files.failed = f"recording: {err}"
@@ -677,7 +719,7 @@ class Daemon:
                     end_why = f"{files.failed}: Hold (the files are valid up to the failure)"
                     break
                 ticks += 1
-                odom = link.odometry(self._core_t(min(tel.t_pos_s, now)))
+                odom = link.odometry(self._odometry_time(tel, now))
                 why = watch.update(now, odom, link.odometry_age_s())
                 if why is not None:
                     end_reason, action = EndReason.FAULT, "hold"
@@ -827,6 +869,25 @@ class Daemon:
             write_metrics(folder / "metrics.json", m)
         except OSError as e:
             log.error("metrics.json: %s", e)
+
+
+class _MissionLogHandler(logging.FileHandler):
+    """The mission's log.txt. A write error (disk full) is reported once on the other
+    handlers and the file handler drops itself, instead of logging's default of a
+    traceback on stderr for every record."""
+
+    def __init__(self, path: Path, fanout: _Fanout):
+        super().__init__(path)
+        self._fanout = fanout
+
+    def handleError(self, record: logging.LogRecord) -> None:  # noqa: N802 (logging's name)
+        with contextlib.suppress(ValueError):
+            self._fanout.handlers.remove(self)
+        err = sys.exc_info()[1]
+        for h in list(self._fanout.handlers):
+            h.handle(logging.LogRecord("snamd.daemon", logging.ERROR, __file__, 0,
+                                       "log.txt: %s; no more lines go to it (the journal "
+                                       "keeps them)", (err,), None))
 
 
 class _Fanout(logging.Handler):

@@ -861,6 +861,8 @@ class UdpArmSource:
         self._last: tuple[float, int, tuple[float | None, ...]] | None = None  # t_rx, seq, a
         self._reported: set[str] = set()
         self._stale_flag = False
+        self._dead_arms: frozenset[int] = frozenset()
+        self._nan_since: dict[int, float] = {}
         self.counters: dict[str, int] = {"packets_ok": 0, "out_of_order": 0, "length": 0,
                                          "magic": 0, "version": 0, "n_arms": 0, "value": 0,
                                          "restarts": 0}
@@ -954,9 +956,33 @@ class UdpArmSource:
         if self._stale_flag:
             self._stale_flag = False
             self._event("arm feed: back")
+        self._note_dead_arms(angles, t_rx)
         if all(a is None for a in angles):
             return None
         return ArmAngles(t_s=t_rx, angle_rad=angles)
+
+    def _note_dead_arms(self, angles: tuple[float | None, ...], t_rx: float) -> None:
+        """The feed marks a dead sensor NaN: one warning when an arm has been NaN for
+        ``stale_after_s`` (a single dropped sample is not a dead sensor), one when it is
+        back, as the BNO055 source does, so a dead arm is never silent."""
+        for i, a in enumerate(angles):
+            if a is None:
+                self._nan_since.setdefault(i, t_rx)
+            else:
+                self._nan_since.pop(i, None)
+        dead = frozenset(i for i, t0 in self._nan_since.items()
+                         if t_rx - t0 >= self.cfg.stale_after_s) | \
+            (self._dead_arms & frozenset(self._nan_since))
+        if dead == self._dead_arms:
+            return
+        for i in sorted(dead - self._dead_arms):
+            self._event(f"arm {i} (udp): stale (no valid angle in the feed); the wrench "
+                        "estimator degrades to odometry-only for it")
+        for i in sorted(self._dead_arms - dead):
+            self._event(f"arm {i} (udp): recovered")
+        if len(dead) == self.n_arms and len(self._dead_arms) < self.n_arms:
+            self._event("all arm IMUs stale: the wrench estimator runs on odometry only")
+        self._dead_arms = dead
 
     def health(self) -> ArmHealth:
         now = self._mono()

@@ -36,6 +36,7 @@ What MAVSDK does by itself and what that means for us (measured or from its sour
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import enum
 import logging
@@ -157,6 +158,7 @@ class Telemetry:
     t_pos_s: float = -math.inf
     q_ned_frd: tuple[float, float, float, float] | None = None
     t_att_s: float = -math.inf
+    t_att_px4_s: float | None = None   # PX4's own time of that sample (time_boot_ms)
     rates_frd_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     armed: bool = False
     mode: Mode = Mode.UNKNOWN
@@ -278,6 +280,8 @@ class MavlinkLink:
     def _on_att(self, q) -> None:
         self.tel.q_ned_frd = (float(q.w), float(q.x), float(q.y), float(q.z))
         self.tel.t_att_s = self.clock()
+        ts = int(getattr(q, "timestamp_us", 0) or 0)
+        self.tel.t_att_px4_s = ts * 1e-6 if ts > 0 else None
         self.tel.n_att += 1
 
     def _on_rates(self, r) -> None:
@@ -463,6 +467,45 @@ class MavlinkLink:
                 getattr(plugin, "un" + sub)(handle)
         self._subs.clear()
         self._release()
+
+
+class SampleClock:
+    """When a sample was taken, on our clock, from the autopilot's own timestamp.
+
+    Telemetry is stamped on arrival by default, but a link delivers in bunches (a serial
+    buffer, a descheduled process): a sample held back 40 ms and the next on time arrive
+    2 ms apart, and differentiating their velocities (the odometry-residual wrench) reads a
+    tenfold acceleration. PX4 stamps each message with its boot time; ``local - remote`` is
+    then the transport delay plus a constant clock offset, and its minimum over a sliding
+    window is the offset with the least delay. ``remote + offset`` is the sample time on our
+    clock, immune to bunching, and follows slow drift. A remote time going backwards (an
+    autopilot reboot) restarts the window.
+    """
+
+    def __init__(self, window_s: float = 2.0):
+        self.window_s = window_s
+        self._hist: collections.deque[tuple[float, float]] = collections.deque()
+        self._last_remote: float | None = None
+        self._last_out: float | None = None
+
+    def update(self, remote_s: float, local_s: float) -> float:
+        """The sample time on the local clock (never before the previous one)."""
+        if self._last_remote is not None and remote_s < self._last_remote:
+            self._hist.clear()
+            self._last_out = None
+        self._last_remote = remote_s
+        d = local_s - remote_s
+        h = self._hist
+        while h and h[-1][1] >= d:         # a monotone deque: the front is the minimum
+            h.pop()
+        h.append((remote_s, d))
+        while h[0][0] < remote_s - self.window_s:
+            h.popleft()
+        out = remote_s + h[0][1]
+        if self._last_out is not None and out < self._last_out:
+            out = self._last_out
+        self._last_out = out
+        return out
 
 
 class StallGuard:

@@ -618,7 +618,7 @@ class FlightRecorder:
         name = errno_mod.errorcode.get(e.errno or 0, "error")
         self._error = f"{name}: {e.strerror or e}"
         self._report(f"recorder {self.path}: write failed ({self._error}); recording stopped, "
-                     f"file valid with {self._durable_msgs} messages; the flight goes on")
+                     f"file valid with {self._durable_msgs} messages")
 
     def _finish(self) -> None:
         self._finished = True

@@ -618,3 +618,35 @@ def test_udp_bind_failure_is_one_line():
             src.start()
     finally:
         blocker.close()
+
+
+def test_udp_feed_dead_arm_is_one_warning_and_recovery_is_one_line():
+    """A NaN arm in the feed: after stale_after_s one 'stale' event, never per packet; a
+    single NaN sample is a dropout, not a dead sensor; a valid angle again: 'recovered'."""
+    import struct as _struct
+
+    from snamd.imu_arms import ArmsConfig, UdpArmSource
+
+    clock = [100.0]
+    src = UdpArmSource(ArmsConfig(source="udp", udp_port=1), monotonic=lambda: clock[0])
+    pack = _struct.Struct("<4sHHId4f").pack
+    nan = float("nan")
+
+    def feed(seq, angles):
+        src.feed(pack(b"SNAR", 1, 4, seq, 0.0, *angles), ("127.0.0.1", 9))
+        src.latest(None, clock[0])
+
+    feed(1, (0.0, 0.0, 0.0, 0.0))
+    src.drain_events()
+    feed(2, (0.0, nan, 0.0, 0.0))             # one dropped sample
+    clock[0] += 0.01
+    feed(3, (0.0, 0.0, 0.0, 0.0))
+    assert not [e for e in src.drain_events() if "arm 1" in e]
+    for k in range(30):                       # 0.3 s of NaN for arm 1
+        clock[0] += 0.01
+        feed(4 + k, (0.0, nan, 0.0, 0.0))
+    ev = [e for e in src.drain_events() if "arm 1" in e]
+    assert len(ev) == 1 and "stale" in ev[0]
+    clock[0] += 0.01
+    feed(40, (0.0, 0.0, 0.0, 0.0))
+    assert [e for e in src.drain_events() if "arm 1" in e] == ["arm 1 (udp): recovered"]

@@ -124,3 +124,36 @@ def test_odometry_watch_frozen_estimator():
         o = Odometry(0.02 * k, (1.0 + 1e-9 * k, 2.0, 0.7), (0.0, 0.0, 0.0),
                      (1.0, 0.0, 0.0, 0.0), 0.0)
         assert w.update(0.02 * k, o, 0.01) is None
+
+
+def test_sample_clock_undoes_bunched_delivery():
+    """PX4 samples every 20 ms; the link holds one back 40 ms so two arrive 2 ms apart:
+    arrival stamps would say 2 ms between them, the sample clock says 20 ms."""
+    from snamd.mavlink_io import SampleClock
+
+    c = SampleClock()
+    offset = 1000.0                            # our clock minus PX4's boot clock
+    out = []
+    late_arrival = 0.0
+    for k in range(60):
+        remote = 5.0 + 0.02 * k
+        local = remote + offset + 0.003
+        if k == 40:
+            local += 0.040                     # held back 40 ms
+            late_arrival = local
+        if k == 41:
+            local = late_arrival + 0.002       # arrives right after the late one
+        out.append(c.update(remote, local))
+    d = np.diff(out)
+    assert d[39] == pytest.approx(0.02, abs=1e-9) and d[40] == pytest.approx(0.02, abs=1e-9)
+    assert out[-1] == pytest.approx(5.0 + 0.02 * 59 + offset + 0.003)
+
+
+def test_sample_clock_restarts_when_the_autopilot_reboots_and_never_goes_back():
+    from snamd.mavlink_io import SampleClock
+
+    c = SampleClock()
+    a = [c.update(100.0 + 0.02 * k, 10.0 + 0.02 * k + 0.005) for k in range(10)]
+    b = c.update(0.5, 10.3)                    # PX4 rebooted: its boot clock restarts
+    assert b == pytest.approx(10.3) and b > a[-1]
+    assert c.update(0.52, 10.32) == pytest.approx(10.32)

@@ -795,3 +795,103 @@ async def test_mavsdk_flies_takeoff_offboard_hold_land():
 
 async def _async(value):
     return value
+
+
+# --------------------------------------------------------------------------- added faults
+
+
+def test_control_freeze_repeats_the_odometry_with_fresh_timestamps(make_sim):
+    ap, peer = make_sim(world="empty", control=("127.0.0.1", 0))
+    take_off(ap, peer)
+    peer.start_stream(0.0, 0.0, 0.65, math.pi / 2)
+    wait_until(ap.offboard_stream_ok, what="a setpoint stream of >= 1 s sim")
+    assert peer.command(M.MAV_CMD_DO_SET_MODE, 1, MAIN_OFFBOARD, 0).result == 0
+    peer.start_stream(1.5, 0.0, 0.65, math.pi / 2)      # fly north: the pose changes
+    peer.wait_type("LOCAL_POSITION_NED", lambda m: m.x > 0.2)
+    reply = control(ap, "freeze 1.0")
+    assert reply.startswith("ok freeze until ")
+    until_s = float(reply.split()[-1])
+    t0_ms = (until_s - 1.0) * 1000.0
+    mark = peer.mark()
+    peer.wait_type("LOCAL_POSITION_NED", lambda m: m.time_boot_ms > until_s * 1000 + 20,
+                   since=mark)
+    lps = [m for m in peer.messages("LOCAL_POSITION_NED", since=mark)
+           if t0_ms + 5 < m.time_boot_ms < until_s * 1000 - 5]
+    ods = [m for m in peer.messages("ODOMETRY", since=mark)
+           if t0_ms * 1e3 + 5e3 < m.time_usec < until_s * 1e6 - 5e3]
+    atts = [m for m in peer.messages("ATTITUDE_QUATERNION", since=mark)
+            if t0_ms + 5 < m.time_boot_ms < until_s * 1000 - 5]
+    assert len(lps) > 20 and len(ods) > 20 and len(atts) > 20
+    # the timestamps advance, the values do not change in a single bit
+    assert len({m.time_boot_ms for m in lps}) == len(lps)
+    assert len({(m.x, m.y, m.z, m.vx, m.vy, m.vz) for m in lps}) == 1
+    assert len({(m.x, m.y, m.z, tuple(m.q), m.vx, m.vy, m.vz) for m in ods}) == 1
+    assert len({(m.q1, m.q2, m.q3, m.q4, m.yawspeed) for m in atts}) == 1
+    # the vehicle itself flew on towards 1.5 m north while its odometry stood still
+    assert ap.status()["y_enu_m"] > lps[0].x + 0.05
+    after = [m for m in peer.messages("LOCAL_POSITION_NED", since=mark)
+             if m.time_boot_ms > until_s * 1000 + 5]
+    assert after and after[-1].x != lps[0].x       # live again after the freeze
+    peer.stop_stream()
+
+
+def _arm_rx() -> socket.socket:
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(WAIT_S)
+    return rx
+
+
+def test_control_arm_dead_sends_nan_for_that_arm_only(make_sim):
+    rx = _arm_rx()
+    try:
+        ap, peer = make_sim(arm_feed=rx.getsockname(), control=("127.0.0.1", 0))
+        assert control(ap, "arm_dead 4 1").startswith("error")
+        assert control(ap, "arm_dead 1").startswith("error")
+        reply = control(ap, "arm_dead 2 0.5")
+        assert reply.startswith("ok arm_dead 2 until ")
+        until_s = float(reply.split()[-1])
+        pkts = [decode_arm_packet(rx.recvfrom(4096)[0]) for _ in range(150)]
+        during = [p for p in pkts if until_s - 0.48 < p.t_s < until_s - 0.02]
+        after = [p for p in pkts if p.t_s > until_s + 0.02]
+        assert len(during) > 10 and len(after) > 10
+        for p in during:
+            assert p.angle_rad[2] is None
+            assert all(p.angle_rad[i] is not None for i in (0, 1, 3))
+        assert all(all(a is not None for a in p.angle_rad) for p in after)
+        reply = control(ap, "arm_dead all 0.2")
+        assert reply.startswith("ok arm_dead all until ")
+        until_s = float(reply.split()[-1])
+        pkts = [decode_arm_packet(rx.recvfrom(4096)[0]) for _ in range(60)]
+        during = [p for p in pkts if until_s - 0.18 < p.t_s < until_s - 0.02]
+        assert during and all(p.angle_rad == (None,) * 4 for p in during)
+    finally:
+        rx.close()
+
+
+def test_control_arm_garbage_sends_only_malformed_datagrams(make_sim):
+    rx = _arm_rx()
+    try:
+        ap, peer = make_sim(arm_feed=rx.getsockname(), control=("127.0.0.1", 0))
+        rx.recvfrom(4096)
+        reply = control(ap, "arm_garbage 0.4")
+        assert reply.startswith("ok arm_garbage until ")
+        whys: set[str] = set()
+        good_after = 0
+        for _ in range(400):
+            data = rx.recvfrom(4096)[0]
+            try:
+                p = decode_arm_packet(data)
+            except ValueError as e:
+                whys.add(str(e).split(":")[1].split()[0])
+                continue
+            if whys:        # a valid packet after the garbage started: the fault is over
+                assert p.t_s >= float(reply.split()[-1]) - 1e-6
+                good_after += 1
+                if good_after > 5:
+                    break
+        # all four kinds of malformation, then valid packets again
+        assert whys == {"expected", "bad", "unsupported", "arm"}, whys
+        assert good_after > 5
+    finally:
+        rx.close()
