@@ -805,7 +805,8 @@ class Daemon:
             title = f"snamd {self.d.mode} - profile {cfg.profile} - {end_reason.value}"
             await self._off_loop(write_plot, folder / "map.png", files.traj,
                                  files.all_points(), None, title)
-            log.info("mission folder: %s", folder)
+            log.info("mission folder: %s (%d map points; %d durable in map.ply)", folder,
+                     core.points_total, files.map.points_written)
             self._mission_log(None)
 
     async def _off_loop(self, fn, *args):

@@ -975,13 +975,17 @@ class UdpArmSource:
             (self._dead_arms & frozenset(self._nan_since))
         if dead == self._dead_arms:
             return
-        for i in sorted(dead - self._dead_arms):
-            self._event(f"arm {i} (udp): stale (no valid angle in the feed); the wrench "
-                        "estimator degrades to odometry-only for it")
+        if len(dead) == self.n_arms and not self._dead_arms:    # all at once: one line
+            self._event("all arm IMUs stale (no valid angle in the feed): the wrench "
+                        "estimator runs on odometry only")
+        else:
+            for i in sorted(dead - self._dead_arms):
+                self._event(f"arm {i} (udp): stale (no valid angle in the feed); the wrench "
+                            "estimator degrades to odometry-only for it")
+            if len(dead) == self.n_arms and len(self._dead_arms) < self.n_arms:
+                self._event("all arm IMUs stale: the wrench estimator runs on odometry only")
         for i in sorted(self._dead_arms - dead):
             self._event(f"arm {i} (udp): recovered")
-        if len(dead) == self.n_arms and len(self._dead_arms) < self.n_arms:
-            self._event("all arm IMUs stale: the wrench estimator runs on odometry only")
         self._dead_arms = dead
 
     def health(self) -> ArmHealth:
