@@ -64,7 +64,6 @@ from .types import ArmAngles, EndReason, Setpoint, State
 
 log = logging.getLogger("snamd.daemon")
 
-SWITCH_INTERVAL_S = 0.0005
 OFFBOARD_CONFIRM_S = 3.0
 OFFBOARD_ATTEMPTS = 3   # MAVSDK, too, gives PX4's heartbeats 3 s to show OFFBOARD
 FAULT_INJECT_ENV = "SNAMD_FAULT_INJECT"   # "1": SIGUSR1 blocks the loop for 0.5 s (tests)
@@ -381,9 +380,6 @@ class Daemon:
 
     # ------------------------------------------------------------------ main
     async def run(self) -> int:
-        # the writer, recorder and MAVSDK callback threads share the GIL with the loop:
-        # a shorter switch interval bounds how long a due tick waits for it (5 ms default)
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._start_logging()
         self._install_signals()
         try:
@@ -664,10 +660,14 @@ class Daemon:
         gc.callbacks[:] = [cb for cb in gc.callbacks if getattr(cb, "__self__", None) is None
                            or not isinstance(cb.__self__, LoopStats)]
         gc.callbacks.append(self.stats.gc_callback)
-        # everything allocated so far (modules, MAVSDK, the core's set-up) is long-lived:
-        # keep it out of the collector's full passes, which otherwise stall the loop
+        # Python's cyclic garbage collector stops every thread while it runs; its automatic
+        # full passes took up to 28 ms in a mission (measured). Everything allocated so far
+        # (modules, MAVSDK, the core's set-up) is long-lived: freeze it out of the
+        # collector, and during the mission collect only the young generations, once a
+        # second right after a tick (a fraction of a millisecond); a full pass at the end.
         gc.collect()
         gc.freeze()
+        gc.disable()
         cpu0, wall0 = time.process_time(), self.clock()
         self.t0 = self._mission_t0 if self._mission_t0 is not None else self.clock()
         self._mission_t0 = None
@@ -765,6 +765,8 @@ class Daemon:
                             log.error("t=%.2f %s (logged once)", t, e)
                     self.stats.send_s.append(self.clock() - c0)
                 files.add_row(t, odom.pos_enu_m, yaw_from_quat(odom.q_wb), res, None)
+                if ticks % 50 == 0:            # after the setpoint is out: see gc.freeze
+                    gc.collect(1)
                 if d.progress_every_s and t >= next_progress:
                     log.info("progress t=%6.1f s  %-18s map points %d", t, res.state.name,
                              core.points_total)
@@ -775,6 +777,7 @@ class Daemon:
                     action = d.end_action
                     break
         finally:
+            gc.enable()
             self.stall_guard.arm(False)
             wall = self.clock() - wall0
             # the whole process (loop, MAVSDK's threads, writers) over the mission
