@@ -355,6 +355,10 @@ def disk_full(out: Path, mount: Path, *, fill_at_s: float | None = None,
     # last progress line
     counts = [int(x) for x in re.findall(r"map points (\d+)", "\n".join(o.daemon_lines))]
     o.extra["core_points_progress"] = counts[-1] if counts else None
+    final = re.search(r"mission folder: .* \((\d+) map points; (\d+) durable in map\.ply\)",
+                      "\n".join(o.daemon_lines))
+    if o.points_core is None and final:       # the daemon's last log line has the counts
+        o.points_core = int(final.group(1))
     if o.points_core is None:
         o.notes.append("metrics.json not written (disk full): the core's final count is "
                        f"unknown (last progress line: {o.extra['core_points_progress']}, "
