@@ -458,6 +458,7 @@ class SimMavlinkAutopilot:
         self.messages_in = 0
         self.bad_datagrams = 0
         self.closed = False
+        self._closing = False
 
     # ================================================================== public
     @property
@@ -554,9 +555,9 @@ class SimMavlinkAutopilot:
 
     def close(self) -> None:
         """Write the final truth files and release the sockets (idempotent)."""
-        if self.closed:
+        if self._closing:
             return
-        self.closed = True
+        self._closing = True
         st = self.sim.state()
         if st.t_s > self._next_traj_t - _TRAJ_PERIOD_S + 1e-9:    # the last partial row
             self._traj_row(st)
@@ -566,6 +567,7 @@ class SimMavlinkAutopilot:
         for s in (self._sock, self._arm_sock, self._ctl_sock):
             if s is not None:
                 s.close()
+        self.closed = True          # only now: whoever waits on it may read the files
 
     # ================================================================== physics
     def _step(self) -> None:

@@ -34,6 +34,9 @@ import yaml
 
 from .config import read_config_mapping
 
+DEMO_ODOM_TIMEOUT_S = 0.5
+DEMO_LOOP_STALL_S = 0.35
+
 
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -49,6 +52,11 @@ def demo_daemon_config(user: dict[str, Any] | None, *, mav_port: int, arm_port: 
     if profile:
         data["profile"] = profile
     d = dict(data.get("daemon") or {})
+    # a demo shares a desktop machine (or a CI runner) with everything else: it tolerates
+    # scheduling stalls the drone's 0.2 s limits would turn into a Hold (configs/drone.yaml
+    # and the fault tests keep 0.2 s)
+    d.setdefault("odom_timeout_s", DEMO_ODOM_TIMEOUT_S)
+    d.setdefault("loop_stall_s", DEMO_LOOP_STALL_S)
     d.update({"mode": "sim", "connection": f"udpin://127.0.0.1:{mav_port}",
               "time_scale": float(speed)})
     data["daemon"] = d

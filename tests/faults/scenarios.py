@@ -143,7 +143,8 @@ def start(out: Path, *, max_time_s: float = 24.0, env: dict[str, str] | None = N
     ``mission_dir``: where the daemon writes the mission (default: ``out``, as the demo).
     """
     run = DemoRun(WORLD, out, speed=SPEED, max_time_s=max_time_s, quiet=True,
-                  daemon_overrides={"progress_every_s": 1.0, **daemon_overrides}, env=env)
+                  daemon_overrides={"progress_every_s": 1.0, "odom_timeout_s": 0.2,
+                                    "loop_stall_s": 0.2, **daemon_overrides}, env=env)
     if mission_dir is not None:
         i = run.d_cmd.index("--mission-dir")
         run.d_cmd[i + 1] = str(mission_dir)
