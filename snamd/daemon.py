@@ -20,10 +20,11 @@ switching out of OFFBOARD -> snamd stops commanding at once and keeps the map; S
 Hold, flush the map, exit 0.
 
 Timing: ticks are scheduled on the monotonic clock at ``t0 + k * period`` (no drift); each
-tick's lateness is measured and reported (loop jitter). Nothing on the loop blocks: MAVSDK
-calls go through its asyncio wrapper (an executor), the map, trajectory and log files are
-written by a writer thread, the recorder has its own, and the BNO055s are read by the arm
-source's worker.
+tick's lateness is measured and reported (loop jitter). Nothing on the loop blocks: telemetry is
+stored by MAVSDK's callback thread, a setpoint is a non-blocking hand-off to MAVSDK's C
+library, commands go through MAVSDK's asyncio wrapper (an executor), the map, trajectory
+and log files are written by a writer thread, the recorder has its own, and the BNO055s
+are read by the arm source's worker.
 
 Time base: the core's t_s is seconds since the mission folder was opened, times
 ``daemon.time_scale`` (1 on a real drone; the sim autopilot's ``--speed`` in simulation, so
@@ -72,8 +73,9 @@ FAULT_INJECT_ENV = "SNAMD_FAULT_INJECT"   # "1": SIGUSR1 blocks the loop for 0.5
 class MissionFiles:
     """The mission folder's writers, on a thread of their own (file I/O off the loop).
 
-    ``map.ply`` and ``trajectory.csv`` are streamed; a write error (disk full) is logged
-    once, the points stay in memory (``points``) and the flight goes on.
+    ``map.ply`` and ``trajectory.csv`` are streamed; the first write error (disk full) is
+    logged once and sets ``failed``, on which the daemon holds the vehicle; the files stay
+    valid up to the failure and the points stay in memory (``points``).
     """
 
     def __init__(self, folder: Path):
@@ -220,6 +222,9 @@ class Daemon:
         self.scale = self.d.time_scale
         self.period_wall_s = 1.0 / fc.snam.control.control_rate_hz / self.scale
         self.fixed_mission_dir = Path(mission_dir) if mission_dir else None
+        if self.fixed_mission_dir is not None and self.d.missions != 1:
+            # every mission would overwrite the previous one's files
+            self.d = dataclasses.replace(self.d, missions=1)
         self.clock = clock
         if notifier is None:
             from .sdnotify import SdNotifier
@@ -238,6 +243,7 @@ class Daemon:
         self._stall_logged = False
         self._block_next_s = 0.0
         self._mission_t0: float | None = None
+        self._stats_on = False
         self.sample_clock = SampleClock()
         self._n_att_seen = -1
         self._odom_t = 0.0
@@ -258,7 +264,7 @@ class Daemon:
 
     def request_stop(self, why: str = "stop requested") -> None:
         if self.stop_reason is None:
-            log.warning("%s: holding, flushing the map and exiting", why)
+            log.warning("%s: stopping (a mission in flight holds and flushes its map)", why)
             self.stop_reason = why
             self.notifier.stopping(why)
 
@@ -315,7 +321,8 @@ class Daemon:
             if late > 2 * period:
                 # a stall: resynchronise instead of firing a burst of catch-up ticks
                 k = int((now - start) / period)
-            self.stats.add(late, period, now)
+            if self._stats_on:
+                self.stats.add(late, period, now)
             if self._block_next_s:
                 b, self._block_next_s = self._block_next_s, 0.0
                 time.sleep(b)  # fault injection only (SNAMD_FAULT_INJECT=1, SIGUSR1)
@@ -574,32 +581,79 @@ class Daemon:
         return False
 
     async def _drone_start(self) -> bool:
-        """Real drone: wait for the pilot. Streams a hold-here setpoint once airborne so PX4
-        accepts the switch to OFFBOARD; never arms or switches modes itself."""
+        """Real drone: wait for the pilot; never arms or switches modes itself.
+
+        Once the vehicle is armed and in the air (and its odometry fresh) snamd streams a
+        hold-here setpoint, so PX4 accepts the pilot's switch to OFFBOARD. The mission
+        starts on a *switch into* OFFBOARD seen by this daemon (not on PX4 merely being in
+        OFFBOARD: after a mission, or a restart in flight, the pilot must switch out and back
+        in), and only with the ground reference known and the vehicle inside the geofence;
+        otherwise snamd keeps the vehicle on a fixed hold-here setpoint and says why."""
         link = self.link
+        d = self.d
         self.neutral_deg = None
+        self._pre_setpoint = None
         self.notifier.status("waiting for the pilot to switch to OFFBOARD")
-        log.info("drone mode: waiting for the pilot (armed, in the air, OFFBOARD)")
-        waiting_logged = False
+        log.info("drone mode: waiting for the pilot (armed, in the air, then OFFBOARD)")
+        said: set[str] = set()
+
+        def once(key: str, level: int, msg: str) -> None:
+            if key not in said:
+                said.add(key)
+                log.log(level, "%s", msg)
+
+        seen_other_mode = False
+        held: Setpoint | None = None       # frozen at the switch: the vehicle holds there
         self.t0 = self.clock()
         async for _now in self._ticks():
             if self.stop_reason:
                 return False
             tel = link.tel
+            fresh = link.odometry_age_s() <= d.odom_timeout_s and link.connected
+            if not fresh:
+                # frozen telemetry must not start a mission or feed a stale hold-here
+                once("stale", logging.WARNING, "no fresh telemetry from PX4: not streaming "
+                     "setpoints (PX4's own failsafes apply)")
+                continue
+            said.discard("stale")
             airborne = tel.armed and tel.landed == Landed.IN_AIR
-            if airborne and tel.mode != Mode.OFFBOARD:
-                sp = self._hold_here_setpoint()
-                if sp is not None:
-                    await link.set_setpoint(sp)
-                    if not waiting_logged:
-                        log.info("in the air: streaming hold-here setpoints; switch to "
-                                 "OFFBOARD to start the mission")
-                        waiting_logged = True
-            if airborne and tel.mode == Mode.OFFBOARD:
-                if link.ground_z_ned_m is None:
-                    log.warning("ground z unknown (snamd started after arming): heights are "
-                                "relative to z = 0 of PX4's local frame")
-                return True
+            if tel.mode != Mode.OFFBOARD:
+                seen_other_mode = True
+                held = None
+                if airborne:
+                    sp = self._hold_here_setpoint()
+                    if sp is not None:
+                        await link.set_setpoint(sp)
+                        self._pre_setpoint = sp
+                        once("streaming", logging.INFO, "in the air: streaming hold-here "
+                             "setpoints; switch to OFFBOARD to start the mission")
+                continue
+            if not seen_other_mode:
+                once("already", logging.WARNING, "PX4 is in OFFBOARD already (a mission just "
+                     "ended, or snamd restarted in flight): switch out of OFFBOARD and back "
+                     "in to start a mission")
+                continue
+            if not airborne:
+                continue
+            if held is None:
+                held = self._pre_setpoint or self._hold_here_setpoint()
+            why = None
+            if link.ground_z_ned_m is None:
+                why = "the ground height is unknown (snamd did not see the vehicle on the " \
+                    "ground before it was armed): land and re-arm"
+            else:
+                o = link.odometry(0.0)
+                lo, hi = d.geofence_min_enu_m, d.geofence_max_enu_m
+                if o is None or not all(lo[i] <= o.pos_enu_m[i] <= hi[i] for i in range(3)):
+                    why = "the vehicle is outside the geofence"
+            if why is not None:
+                once("refuse", logging.ERROR, f"not starting the mission: {why}; holding "
+                     "the vehicle where it was at the switch")
+                if held is not None:
+                    await link.set_setpoint(held)
+                continue
+            self._pre_setpoint = held
+            return True
         return False
 
     # ------------------------------------------------------------------ mission
@@ -613,7 +667,14 @@ class Daemon:
         d = self.d
         link = self.link
         folder = self.fixed_mission_dir or _mission_folder(self.fc)
-        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            files = MissionFiles(folder)
+        except OSError as e:      # a full or read-only card: no mission without its map
+            log.error("mission folder %s: %s; not flying the mission: Hold", folder,
+                      e.strerror or e)
+            await self._hold()
+            return
         self.last_mission_dir = folder
         self._mission_log(folder)
         cfg = self.fc.snam
@@ -624,7 +685,6 @@ class Daemon:
             cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(
                 cfg.vehicle, has_arm_sensors=False))
         core = Core(cfg)
-        files = MissionFiles(folder)
         self.recorder = None
         if d.record:
             try:
@@ -637,7 +697,9 @@ class Daemon:
             except Exception as e:
                 log.error("flight recorder unavailable: %s; flying without a recording", e)
         guard = SetpointGuard(d.geofence_min_enu_m, d.geofence_max_enu_m,
-                              d.max_setpoint_step_m)
+                              d.max_setpoint_step_m, max_offset_m=d.max_setpoint_offset_m,
+                              max_vel_ff_m_s=d.max_vel_ff_m_s,
+                              max_acc_ff_m_s2=d.max_acc_ff_m_s2)
         watch = OdometryWatch(d.odom_timeout_s)
         max_tilt = math.radians(d.max_tilt_deg)
         pre = getattr(self, "_pre_setpoint", None)
@@ -645,7 +707,6 @@ class Daemon:
             guard.reset(pre.pos_enu_m)
         log.info("mission started -> %s", folder)
         self.notifier.status(f"mission running -> {folder}")
-        self.stall_guard.arm(True)
         events: list[tuple[float, str]] = []
         logged: set[str] = set()
         end_reason: EndReason | None = None
@@ -674,6 +735,9 @@ class Daemon:
         self.sample_clock = SampleClock()      # its offsets are in this mission's time base
         self._n_att_seen = -1
         t = 0.0
+        down_since: float | None = None
+        self._stats_on = True
+        self.stall_guard.arm(True)         # last: nothing slow between this and the ticks
         try:
             async for now in self._ticks():
                 t = self._core_t(now)
@@ -681,9 +745,9 @@ class Daemon:
                 # -- the pilot or a failsafe took the vehicle out of OFFBOARD (the mode
                 # comes with PX4's 1 Hz heartbeat: right after the entry it may still show
                 # the previous mode)
-                if self.stall_guard.fired:   # it has already sent PX4 to Hold
+                if self.stall_guard.fired:   # it has asked PX4 for Hold; make sure of it
                     end_reason, end_why, action = EndReason.FAULT, "control loop stalled: " \
-                        "left offboard (Hold)", "none"
+                        "left offboard", "hold"
                     break
                 if tel.mode == Mode.OFFBOARD:
                     seen_offboard = True
@@ -707,6 +771,17 @@ class Daemon:
                 if self.stop_reason:
                     end_reason, end_why, action = EndReason.STOPPED, self.stop_reason, "hold"
                     break
+                # -- disarmed (kill switch) or on the ground: nothing to command
+                if not tel.armed or tel.landed == Landed.ON_GROUND:
+                    down_since = now if down_since is None else down_since
+                    if now - down_since > 0.5:
+                        end_reason, action = EndReason.STOPPED, "none"
+                        end_why = "the vehicle is " + ("disarmed" if not tel.armed else
+                                                       "on the ground") + \
+                            ": snamd stopped commanding; the map is kept"
+                        break
+                else:
+                    down_since = None
                 # -- the mission's files: a map that cannot be written is no mission
                 if files.failed is None and self.recorder is not None and ticks % 25 == 0:
                     for ev in self.recorder.drain_events():
@@ -748,17 +823,23 @@ class Daemon:
                     first_traversal_t = t
                 files.add_points(res.new_map_points)
                 if res.setpoint is not None:
-                    v = guard.apply(res.setpoint)
+                    v = guard.apply(res.setpoint, odom.pos_enu_m if odom.is_finite() else None)
                     for flag, msg in ((v.fenced, "setpoint clamped into the geofence"),
                                       (v.step_capped, "setpoint jump capped at "
-                                       f"{d.max_setpoint_step_m:g} m")):
+                                       f"{d.max_setpoint_step_m:g} m"),
+                                      (v.offset_capped, "setpoint kept within "
+                                       f"{d.max_setpoint_offset_m:g} m of the vehicle"),
+                                      (v.ff_capped, "feed-forward capped"),
+                                      (v.rejected, "non-finite setpoint rejected (the last "
+                                                   "good one is sent)")):
                         if flag and msg not in logged:
                             logged.add(msg)
                             log.warning("t=%.2f %s (logged once)", t, msg)
                             self._event("safety", msg)
                     c0 = self.clock()
                     try:
-                        await link.set_setpoint(v.setpoint)
+                        if v.setpoint is not None:
+                            await link.set_setpoint(v.setpoint)
                     except LinkError as e:   # MAVSDK still re-sends the previous one
                         if "send" not in logged:
                             logged.add("send")
@@ -776,41 +857,79 @@ class Daemon:
                     end_why = f"mission ended: {end_reason.value}"
                     action = d.end_action
                     break
+        except Exception:             # the core or a writer failed: hold, keep the map
+            log.exception("t=%.2f internal error in the mission loop", t)
+            end_reason, end_why, action = EndReason.FAULT, "internal error (see the " \
+                "traceback above): Hold", "hold"
         finally:
             gc.enable()
+            self._stats_on = False
             self.stall_guard.arm(False)
             wall = self.clock() - wall0
             # the whole process (loop, MAVSDK's threads, writers) over the mission
             self.stats.cpu_share = (time.process_time() - cpu0) / wall if wall > 0 else None
-            if end_reason is None:     # an exception: hold the vehicle first
-                end_reason, end_why, action = EndReason.FAULT, "internal error", "hold"
-            if end_reason in (EndReason.STOPPED, EndReason.FAULT):
-                for e in core.stop(t, end_reason):
-                    events.append((t, e))
-                if self.recorder is not None:
-                    self.recorder.record_stop(t, end_reason)
-            pts = core.flush_map()
+            if end_reason is None:     # cancelled
+                end_reason, end_why, action = EndReason.STOPPED, "cancelled", "hold"
+            pinger = asyncio.get_running_loop().create_task(self._feed_watchdog(30.0))
+            try:
+                await self._end_mission(folder, core, files, cfg, end_reason, end_why, action,
+                                        t, events, first_traversal_t)
+            finally:
+                pinger.cancel()
+
+    async def _feed_watchdog(self, max_s: float) -> None:
+        """While a mission is wound up (vehicle command, files): the loop is alive but not
+        ticking; feed systemd's watchdog for at most ``max_s``."""
+        t_end = self.clock() + max_s
+        while self.clock() < t_end:
+            now = self.clock()
+            self.watchdog.tick_advanced(now)
+            self.watchdog.maybe_ping(now)
+            await asyncio.sleep(0.25)
+
+    async def _end_mission(self, folder: Path, core: Core, files: MissionFiles, cfg,
+                           end_reason: EndReason, end_why: str, action: str, t: float,
+                           events, first_traversal_t) -> None:
+        """The vehicle first, then the core's last points and the files, each step on its
+        own so one failing does not skip the others."""
+        level = logging.INFO if end_reason != EndReason.FAULT else logging.ERROR
+        log.log(level, "t=%.2f %s", t, end_why)
+        if action == "land" and not await self.link.land():
+            action = "hold"
+        if action == "hold":
+            await self._hold()
+
+        def step(what: str, fn, *args):
+            try:
+                return fn(*args)
+            except Exception as e:
+                log.error("mission end: %s: %s", what, e)
+                return None
+
+        self._event("end", end_why)
+        if end_reason in (EndReason.STOPPED, EndReason.FAULT):
+            for e in step("core stop", core.stop, t, end_reason) or []:
+                events.append((t, e))
             if self.recorder is not None:
-                self.recorder.record_flush(t, pts)
+                step("recording the stop", self.recorder.record_stop, t, end_reason)
+        pts = step("map flush", core.flush_map)
+        if pts is not None:
+            if self.recorder is not None:
+                step("recording the flush", self.recorder.record_flush, t, pts)
             files.add_points(pts)
-            level = logging.INFO if end_reason not in (EndReason.FAULT,) else logging.ERROR
-            log.log(level, "t=%.2f %s", t, end_why)
-            self._event("end", end_why)
-            if action == "hold" or action == "land" and not await link.land():
-                await self._hold()
-            files.close()
-            if self.recorder is not None:
-                self.recorder.close()
-            self._write_metrics(folder, core, files, cfg, end_reason, end_why, t, events,
-                                first_traversal_t, action)
-            if os.environ.get("SNAMD_LOOP_TRACE") == "1":
-                self.stats.write_trace(folder / "loop_trace.csv")
-            title = f"snamd {self.d.mode} - profile {cfg.profile} - {end_reason.value}"
-            await self._off_loop(write_plot, folder / "map.png", files.traj,
-                                 files.all_points(), None, title)
-            log.info("mission folder: %s (%d map points; %d durable in map.ply)", folder,
-                     core.points_total, files.map.points_written)
-            self._mission_log(None)
+        await self._off_loop(files.close)
+        if self.recorder is not None:
+            await self._off_loop(self.recorder.close)
+        step("metrics.json", self._write_metrics, folder, core, files, cfg, end_reason,
+             end_why, t, events, first_traversal_t, action)
+        if os.environ.get("SNAMD_LOOP_TRACE") == "1":
+            step("loop trace", self.stats.write_trace, folder / "loop_trace.csv")
+        title = f"snamd {self.d.mode} - profile {cfg.profile} - {end_reason.value}"
+        await self._off_loop(write_plot, folder / "map.png", files.traj, files.all_points(),
+                             None, title)
+        log.info("mission folder: %s (%d map points; %d durable in map.ply)", folder,
+                 core.points_total, files.map.points_written)
+        self._mission_log(None)
 
     async def _off_loop(self, fn, *args):
         """Run ``fn`` on a worker thread while the loop keeps the systemd watchdog fed."""
@@ -827,6 +946,12 @@ class Daemon:
             return None
 
     async def _hold(self) -> None:
+        """Leave offboard into Hold - unless PX4 is already out of OFFBOARD (the pilot or a
+        failsafe took over, or the stall guard's Hold went through): never override them."""
+        mode = self.link.tel.mode
+        if mode not in (Mode.OFFBOARD, Mode.UNKNOWN):
+            log.info("no Hold sent: PX4 is in %s already", mode.value)
+            return
         try:
             await self.link.offboard.stop()   # stops MAVSDK's re-send; PX4 -> Hold
         except Exception as e:

@@ -50,10 +50,15 @@ class DaemonConfig:
     geofence_min_enu_m: tuple[float, ...] = seq((-5.0, -5.0, 0.2), -10000.0, 10000.0, 3,
                                                 "setpoints are clamped into this box")
     geofence_max_enu_m: tuple[float, ...] = seq((5.0, 5.0, 2.0), -10000.0, 10000.0, 3)
-    max_setpoint_step_m: float = num(0.5, 0.01, 10.0, "largest setpoint jump per tick")
+    max_setpoint_step_m: float = num(0.5, 0.01, 2.0, "largest setpoint jump per tick")
+    max_setpoint_offset_m: float = num(0.6, 0.05, 5.0, "setpoints stay this close to the "
+                                       "vehicle (the core's lead is under 0.25 m)")
+    max_vel_ff_m_s: float = num(1.0, 0.0, 5.0, "velocity feed-forward norm limit")
+    max_acc_ff_m_s2: float = num(3.0, 0.0, 10.0, "acceleration feed-forward norm limit "
+                                 "(the contact force is ~1 m/s^2)")
     max_tilt_deg: float = num(30.0, 5.0, 80.0, "|roll| or |pitch| beyond this -> Land")
-    odom_timeout_s: float = num(0.2, 0.02, 5.0, "no valid odometry this long -> Hold (wall s)")
-    loop_stall_s: float = num(0.2, 0.02, 5.0, "loop stalled this long -> Hold (wall s)")
+    odom_timeout_s: float = num(0.2, 0.06, 2.0, "no valid odometry this long -> Hold (wall s)")
+    loop_stall_s: float = num(0.2, 0.06, 0.9, "loop stalled this long -> Hold (wall s)")
     record: bool = True      # the flight recorder (recording.mcap in the mission folder)
     record_max_mb: float = num(512.0, 1.0, 100000.0, "recording size limit")
     time_scale: float = num(1.0, 0.1, 10.0, "sim only: the sim autopilot's --speed")
@@ -83,6 +88,12 @@ def daemon_config_from_dict(data: dict[str, Any] | None,
         if lo[i] >= hi[i]:
             raise ConfigError(f"daemon.geofence_min_enu_m[{i}]: {lo[i]:g} must be below "
                               f"daemon.geofence_max_enu_m[{i}] ({hi[i]:g}) ({ax})")
+    if lo[2] < 0.1:
+        raise ConfigError(f"daemon.geofence_min_enu_m[2]: {lo[2]:g} must be at least 0.1 m "
+                          "(heights are above the ground the vehicle armed on)")
+    if 0.0 < daemon.px4_mc_yaw_p < 0.5:
+        raise ConfigError(f"daemon.px4_mc_yaw_p: {daemon.px4_mc_yaw_p:g} must be 0 (no yaw "
+                          "lead) or at least 0.5 (PX4's MC_YAW_P)")
     if daemon.mode == "drone" and daemon.time_scale != 1.0:
         raise ConfigError("daemon.time_scale: only a simulation runs faster than real time "
                           "(daemon.mode is drone)")

@@ -54,6 +54,7 @@ from .types import Odometry, Setpoint
 log = logging.getLogger("snamd.mavlink")
 
 DEFAULT_URL = "udpin://0.0.0.0:14540"
+MAX_YAW_LEAD_RAD = 0.5     # the yaw-rate lead (see setpoint_to_px4) is clamped to this
 
 
 class LinkError(RuntimeError):
@@ -139,7 +140,9 @@ def setpoint_to_px4(sp: Setpoint, ground_z_ned_m: float,
     x, y, z = sp.pos_enu_m
     vx, vy, vz = sp.vel_ff_enu_m_s
     ax, ay, az = sp.acc_ff_enu_m_s2
-    yaw_enu = sp.yaw_rad + (sp.yaw_rate_ff_rad_s / mc_yaw_p if mc_yaw_p > 0 else 0.0)
+    lead = sp.yaw_rate_ff_rad_s / mc_yaw_p if mc_yaw_p > 0 else 0.0
+    lead = min(max(lead, -MAX_YAW_LEAD_RAD), MAX_YAW_LEAD_RAD)   # never past the turn
+    yaw_enu = sp.yaw_rad + lead
     yaw_ned = math.degrees(wrap_2pi(yaw_enu_to_ned(yaw_enu)))
     if yaw_ned > 180.0:
         yaw_ned -= 360.0

@@ -3,10 +3,11 @@
 Each check is a function of its inputs only (no clocks, no I/O) so it is tested on its own
 and the daemon only decides what to do with the verdict:
 
-* :class:`SetpointGuard` - every setpoint is clamped into the geofence box and its jump
-  from the previous setpoint sent is capped (a wild setpoint from a bad estimate must not
-  throw the vehicle across the room). Velocity and acceleration feed-forwards are zeroed
-  on the axes the fence clamps, so PX4 is not pushed into the fence.
+* :class:`SetpointGuard` - a non-finite setpoint is never sent (the last good one is); every
+  setpoint is clamped into the geofence box, its jump from the previous setpoint is capped
+  and it is kept within a distance of the vehicle (a wild setpoint from a bad estimate must
+  not throw the vehicle across the room); the velocity and acceleration feed-forwards are
+  bounded, and zeroed on the axes the fence clamps, so PX4 is not pushed into the fence.
 * :func:`tilt_exceeded` - |roll| or |pitch| beyond the limit (the lab's code compared the
   signed angle, so a roll of -40 deg passed).
 * :class:`OdometryWatch` - when the last valid (finite) odometry is older than the timeout.
@@ -23,26 +24,47 @@ from .types import Odometry, Setpoint
 
 @dataclass(frozen=True)
 class GuardVerdict:
-    setpoint: Setpoint
-    fenced: bool        # a coordinate was clamped into the geofence
-    step_capped: bool   # the jump from the previous setpoint was shortened
+    setpoint: Setpoint | None   # None: nothing safe to send (a non-finite first setpoint)
+    fenced: bool = False        # a coordinate was clamped into the geofence
+    step_capped: bool = False   # the jump from the previous setpoint was shortened
+    offset_capped: bool = False  # pulled back to within max_offset_m of the vehicle
+    ff_capped: bool = False     # a feed-forward was limited (or non-finite, zeroed)
+    rejected: bool = False      # non-finite position/yaw: the last good setpoint instead
+
+
+def _cap_norm(v: list[float], limit: float) -> tuple[list[float], bool]:
+    bad = any(not math.isfinite(x) for x in v)
+    v = [x if math.isfinite(x) else 0.0 for x in v]
+    n = math.sqrt(sum(x * x for x in v))
+    if n > limit:
+        return [x * limit / n for x in v], True
+    return v, bad
 
 
 class SetpointGuard:
-    def __init__(self, fence_min_enu_m, fence_max_enu_m, max_step_m: float):
+    def __init__(self, fence_min_enu_m, fence_max_enu_m, max_step_m: float, *,
+                 max_offset_m: float = math.inf, max_vel_ff_m_s: float = math.inf,
+                 max_acc_ff_m_s2: float = math.inf):
         self.lo = tuple(float(v) for v in fence_min_enu_m)
         self.hi = tuple(float(v) for v in fence_max_enu_m)
         self.max_step_m = float(max_step_m)
+        self.max_offset_m = float(max_offset_m)
+        self.max_vel = float(max_vel_ff_m_s)
+        self.max_acc = float(max_acc_ff_m_s2)
         self.last: tuple[float, float, float] | None = None
+        self.last_good: Setpoint | None = None
 
     def reset(self, pos_enu_m=None) -> None:
         """Forget the previous setpoint (or start from ``pos_enu_m``, e.g. the vehicle)."""
         self.last = None if pos_enu_m is None else tuple(float(v) for v in pos_enu_m)
 
-    def apply(self, sp: Setpoint) -> GuardVerdict:
+    def apply(self, sp: Setpoint, vehicle_pos_enu_m=None) -> GuardVerdict:
+        """The setpoint to send: finite, in the fence, near the vehicle, no wild jumps."""
+        if not all(math.isfinite(v) for v in (*sp.pos_enu_m, sp.yaw_rad)):
+            return GuardVerdict(self.last_good, rejected=True)
         p = [float(v) for v in sp.pos_enu_m]
-        vel = list(sp.vel_ff_enu_m_s)
-        acc = list(sp.acc_ff_enu_m_s2)
+        vel, cap_v = _cap_norm(list(sp.vel_ff_enu_m_s), self.max_vel)
+        acc, cap_a = _cap_norm(list(sp.acc_ff_enu_m_s2), self.max_acc)
         fenced = False
         for i in range(3):
             c = min(max(p[i], self.lo[i]), self.hi[i])
@@ -56,16 +78,28 @@ class SetpointGuard:
                     acc[i] = 0.0
         capped = False
         if self.last is not None:
-            d = [p[i] - self.last[i] for i in range(3)]
-            n = math.sqrt(sum(x * x for x in d))
-            if n > self.max_step_m:
-                capped = True
-                s = self.max_step_m / n
-                p = [self.last[i] + d[i] * s for i in range(3)]
+            p, capped = _within(p, self.last, self.max_step_m)
+        offset = False
+        if vehicle_pos_enu_m is not None:
+            p, offset = _within(p, tuple(float(v) for v in vehicle_pos_enu_m),
+                                self.max_offset_m)
         self.last = (p[0], p[1], p[2])
+        yr = sp.yaw_rate_ff_rad_s if math.isfinite(sp.yaw_rate_ff_rad_s) else 0.0
         out = replace(sp, pos_enu_m=(p[0], p[1], p[2]), vel_ff_enu_m_s=tuple(vel),
-                      acc_ff_enu_m_s2=tuple(acc))
-        return GuardVerdict(out, fenced, capped)
+                      acc_ff_enu_m_s2=tuple(acc), yaw_rate_ff_rad_s=yr)
+        self.last_good = out
+        return GuardVerdict(out, fenced, capped, offset, cap_v or cap_a)
+
+
+def _within(p: list[float], ref: tuple[float, float, float],
+            limit: float) -> tuple[list[float], bool]:
+    """``p`` moved towards ``ref`` until it is at most ``limit`` from it."""
+    d = [p[i] - ref[i] for i in range(3)]
+    n = math.sqrt(sum(x * x for x in d))
+    if n <= limit:
+        return p, False
+    s = limit / n
+    return [ref[i] + d[i] * s for i in range(3)], True
 
 
 def tilt_exceeded(q_wb, max_tilt_rad: float) -> tuple[bool, float, float]:

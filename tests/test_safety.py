@@ -157,3 +157,32 @@ def test_sample_clock_restarts_when_the_autopilot_reboots_and_never_goes_back():
     b = c.update(0.5, 10.3)                    # PX4 rebooted: its boot clock restarts
     assert b == pytest.approx(10.3) and b > a[-1]
     assert c.update(0.52, 10.32) == pytest.approx(10.32)
+
+
+def test_non_finite_setpoint_is_never_sent_and_never_poisons_the_step_cap():
+    g = SetpointGuard((-10, -10, 0.1), (10, 10, 5), 0.5)
+    first = g.apply(Setpoint((math.nan, 0.0, 0.7), 0.0))
+    assert first.rejected and first.setpoint is None         # nothing good to send yet
+    good = g.apply(_sp(1.0, 1.0))
+    v = g.apply(Setpoint((1.0, math.nan, 0.7), 0.0))
+    assert v.rejected and v.setpoint == good.setpoint       # the last good one again
+    v = g.apply(Setpoint((1.0, 1.0, 0.7), math.inf))
+    assert v.rejected and v.setpoint == good.setpoint
+    # the cap still holds after the NaNs
+    jump = g.apply(_sp(4.9, 4.9))
+    assert jump.step_capped
+    assert np.linalg.norm(np.subtract(jump.setpoint.pos_enu_m, (1.0, 1.0, 0.7))) == \
+        pytest.approx(0.5)
+
+
+def test_setpoint_is_kept_near_the_vehicle_and_feedforwards_are_bounded():
+    g = SetpointGuard((-10, -10, 0.1), (10, 10, 5), 10.0, max_offset_m=0.6,
+                      max_vel_ff_m_s=1.0, max_acc_ff_m_s2=3.0)
+    v = g.apply(_sp(3.0, 0.0, acc=(6.0, 8.0, 0.0), vel=(0.0, math.nan, 0.0)),
+                vehicle_pos_enu_m=(0.0, 0.0, 0.7))
+    assert v.offset_capped and v.ff_capped
+    assert v.setpoint.pos_enu_m == pytest.approx((0.6, 0.0, 0.7))
+    assert np.linalg.norm(v.setpoint.acc_ff_enu_m_s2) == pytest.approx(3.0)
+    assert v.setpoint.vel_ff_enu_m_s == (0.0, 0.0, 0.0)
+    ok = g.apply(_sp(0.2, 0.1, acc=(1.0, 0.0, 0.0)), vehicle_pos_enu_m=(0.0, 0.0, 0.7))
+    assert not (ok.offset_capped or ok.ff_capped or ok.fenced or ok.step_capped)
