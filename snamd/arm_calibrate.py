@@ -37,6 +37,7 @@ import yaml
 from .calibration import CalibrationError, neutral_from_samples
 from .config import ConfigError, config_from_dict, read_yaml
 from .imu_arms import ArmSource, ArmSourceError, Quat
+from .map_writer import fsync_dir
 
 log = logging.getLogger(__name__)
 
@@ -176,11 +177,7 @@ def write_neutral_to_config(path: str | Path, neutral_deg: Sequence[float]) -> N
             os.unlink(tmp)
         raise ConfigError(f"{p}: cannot write ({e.strerror or e})") from None
     try:
-        dfd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+        fsync_dir(directory)
     except OSError as e:  # some filesystems cannot fsync a directory; the rename is done
         log.debug("%s: directory fsync failed: %s", directory, e)
 

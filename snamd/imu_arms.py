@@ -371,7 +371,32 @@ class _Arm:
         self.implausible_flag = False
 
 
-class Bno055ArmSource:
+class _EventLog:
+    """One-line, log-worthy events for ``drain_events`` (the daemon logs them), kept the
+    same way by both arm sources. Needs ``_lock``, ``_events`` (a deque), ``_reported``."""
+
+    _lock: threading.Lock
+    _events: deque[str]
+    _reported: set[str]
+
+    def _event(self, msg: str) -> None:
+        log.info("%s", msg)
+        with self._lock:
+            self._events.append(msg)
+
+    def _event_once(self, kind: str, msg: str) -> None:
+        if kind not in self._reported:
+            self._reported.add(kind)
+            self._event(msg)
+
+    def drain_events(self) -> list[str]:
+        with self._lock:
+            out = list(self._events)
+            self._events.clear()
+        return out
+
+
+class Bno055ArmSource(_EventLog):
     """Four (``n_arms``) BNO055s behind a TCA9548A, read by a worker thread over smbus2.
 
     ``bus_factory(bus_number)`` returns an smbus2.SMBus-like object (tests pass a fake);
@@ -402,6 +427,7 @@ class Bno055ArmSource:
         self._run_thread = run_thread
         self._lock = threading.Lock()
         self._events: deque[str] = deque(maxlen=1000)
+        self._reported: set[str] = set()
         self._bus: Any = None
         self._selected: int | None = None
         self._thread: threading.Thread | None = None
@@ -705,11 +731,6 @@ class Bno055ArmSource:
                         "estimator uses the arm springs again")
         self._any_ok_before = n_ok > 0
 
-    def _event(self, msg: str) -> None:
-        log.info("%s", msg)
-        with self._lock:
-            self._events.append(msg)
-
     # ---------------------------------------------------------------- consumer
 
     def realign(self, arms: Sequence[int] | None = None) -> None:
@@ -788,12 +809,6 @@ class Bno055ArmSource:
             counters = dict(self.counters)
         return ArmHealth(self.source_name, arms, counters)
 
-    def drain_events(self) -> list[str]:
-        with self._lock:
-            out = list(self._events)
-            self._events.clear()
-        return out
-
 
 # --------------------------------------------------------------------------- UDP feed
 
@@ -836,7 +851,7 @@ def decode_arm_packet(data: bytes, n_arms: int = 4
     return int(seq_no), float(t_s), tuple(out)
 
 
-class UdpArmSource:
+class UdpArmSource(_EventLog):
     """The simulator's arm feed (one datagram per sample) received by a worker thread.
 
     Angles are already relative to the body, so ``body_q_wb`` is not used. A datagram
@@ -1002,21 +1017,6 @@ class UdpArmSource:
                                0, 0, None, err) for i in range(self.n_arms))
         return ArmHealth(self.source_name, arms, counters)
 
-    def drain_events(self) -> list[str]:
-        with self._lock:
-            out = list(self._events)
-            self._events.clear()
-        return out
-
-    def _event(self, msg: str) -> None:
-        log.info("%s", msg)
-        with self._lock:
-            self._events.append(msg)
-
-    def _event_once(self, kind: str, msg: str) -> None:
-        if kind not in self._reported:
-            self._reported.add(kind)
-            self._event(msg)
 
 
 # --------------------------------------------------------------------------- factory

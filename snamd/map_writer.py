@@ -79,6 +79,15 @@ def _header(binary: bool) -> bytes:
     ).encode("ascii")
 
 
+def fsync_dir(directory: str | os.PathLike[str]) -> None:
+    """fsync a directory, so a file just created or renamed in it survives a power cut."""
+    dir_fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
 def _pwrite_all(fd: int, data: bytes | memoryview, offset: int) -> None:
     """``os.pwrite`` until everything is written: a short write is not an error by itself."""
     view = memoryview(data)
@@ -147,11 +156,7 @@ class PlyMapWriter:
             _pwrite_all(fd, header, 0)
             os.fsync(fd)
             os.replace(tmp, self._path)
-            dir_fd = os.open(directory, os.O_RDONLY)
-            try:
-                os.fsync(dir_fd)           # make the new directory entry itself durable
-            finally:
-                os.close(dir_fd)
+            fsync_dir(directory)           # make the new directory entry itself durable
         except OSError as e:
             if fd >= 0:
                 os.close(fd)

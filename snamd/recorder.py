@@ -75,6 +75,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from .config import ConfigError, SnamConfig, config_from_dict, config_to_dict
+from .map_writer import fsync_dir
 from .types import (
     ArmAngles,
     EndReason,
@@ -431,11 +432,7 @@ class FlightRecorder:
                 raise ValueError(f"max_bytes {self._max_bytes} is too small for the meta record "
                                  f"({self._sink.committed} bytes)")
             os.replace(tmp, self.path)
-            dir_fd = os.open(directory, os.O_RDONLY)
-            try:
-                os.fsync(dir_fd)
-            finally:
-                os.close(dir_fd)
+            fsync_dir(directory)
         except OSError as e:
             if fd >= 0:
                 os.close(fd)
