@@ -60,6 +60,7 @@ from .frames import wrap_2pi, yaw_from_quat
 from .map_writer import MapWriteError, PlyMapWriter
 from .mavlink_io import Landed, LinkError, MavlinkLink, Mode, SampleClock, StallGuard
 from .mission_log import TrajectoryLog, write_metrics, write_plot
+from .recorder import Mailbox
 from .safety import OdometryWatch, SetpointGuard, tilt_exceeded
 from .types import ArmAngles, EndReason, Setpoint, State
 
@@ -83,7 +84,7 @@ class MissionFiles:
         self.map = PlyMapWriter(folder / "map.ply", binary=False)
         self.traj = TrajectoryLog(folder / "trajectory.csv")
         self.points: list[np.ndarray] = []
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._q = Mailbox(100_000)        # appended by the loop, polled by the thread
         self._traj_dead = False
         self.failed: str | None = None      # the first write error (the daemon holds)
         self._thread = threading.Thread(target=self._run, name="snamd-files", daemon=True)
@@ -92,10 +93,16 @@ class MissionFiles:
     def add_points(self, pts: np.ndarray) -> None:
         if len(pts):
             self.points.append(pts)
-            self._q.put(("pts", pts))
+            self._put(("pts", pts))
 
     def add_row(self, *args) -> None:
-        self._q.put(("row", args))
+        self._put(("row", args))
+
+    def _put(self, item: tuple) -> None:
+        try:
+            self._q.put_nowait(item)
+        except queue.Full:                 # the disk stalls for minutes: say so once
+            self._fail("mission files: the writer is more than 100000 items behind", "")
 
     def _run(self) -> None:
         while True:
@@ -131,7 +138,7 @@ class MissionFiles:
 
     def close(self) -> None:
         if self._thread.is_alive():
-            self._q.put(("close", None))
+            self._q.put(("close", None), timeout=10.0)
             self._thread.join(timeout=10.0)
 
     def all_points(self) -> np.ndarray:

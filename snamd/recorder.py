@@ -326,6 +326,54 @@ class _Sink:
 _CLOSE = ("close",)
 
 
+class Mailbox:
+    """A bounded FIFO the control loop appends to without waking the writer thread.
+
+    ``queue.Queue`` notifies a condition variable on every put: the writer thread woke for
+    every record, a thread and GIL hand-off inside each 50 Hz tick. Here the loop only
+    appends to a deque (atomic under the GIL) and the writer polls it every 20 ms, which
+    costs the recording nothing: it is flushed every ``flush_interval_s`` anyway. The same
+    ``put_nowait``/``get``/``get_nowait`` and ``queue.Full``/``queue.Empty`` as a Queue.
+    """
+
+    POLL_S = 0.02
+
+    def __init__(self, maxsize: int):
+        self.maxsize = maxsize
+        self._d: collections.deque = collections.deque()
+
+    def put_nowait(self, item) -> None:
+        if len(self._d) >= self.maxsize:
+            raise queue.Full
+        self._d.append(item)
+
+    def put(self, item, timeout: float | None = None) -> None:
+        t_end = None if timeout is None else time.monotonic() + timeout
+        while len(self._d) >= self.maxsize:
+            if t_end is not None and time.monotonic() >= t_end:
+                raise queue.Full
+            time.sleep(self.POLL_S)
+        self._d.append(item)
+
+    def get_nowait(self):
+        try:
+            return self._d.popleft()
+        except IndexError:
+            raise queue.Empty from None
+
+    def get(self, timeout: float | None = None):
+        t_end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                return self._d.popleft()
+            except IndexError:
+                pass
+            left = self.POLL_S if t_end is None else t_end - time.monotonic()
+            if left <= 0:
+                raise queue.Empty
+            time.sleep(min(self.POLL_S, left))
+
+
 class FlightRecorder:
     """Records every core call of a mission into ``path`` (MCAP; see the module docstring).
 
@@ -376,10 +424,10 @@ class FlightRecorder:
 
         self._fd = self._create(cfg, source, meta or {})
         self._last_flush = clock()
-        self._q: queue.Queue[tuple] | None = None
+        self._q: Mailbox | None = None
         self._thread: threading.Thread | None = None
         if threaded:
-            self._q = queue.Queue(maxsize=queue_size)
+            self._q = Mailbox(queue_size)
             self._thread = threading.Thread(target=self._run, name="snamd-recorder",
                                             daemon=True)
             self._thread.start()
