@@ -67,6 +67,7 @@ from .types import ArmAngles, EndReason, Setpoint, State
 log = logging.getLogger("snamd.daemon")
 
 OFFBOARD_CONFIRM_S = 3.0
+GC_NO_FULL_PASSES = 1_000_000   # gen-2 threshold during a mission: no automatic full pass
 OFFBOARD_ATTEMPTS = 3   # MAVSDK, too, gives PX4's heartbeats 3 s to show OFFBOARD
 FAULT_INJECT_ENV = "SNAMD_FAULT_INJECT"   # "1": SIGUSR1 blocks the loop for 0.5 s (tests)
 
@@ -731,11 +732,12 @@ class Daemon:
         # Python's cyclic garbage collector stops every thread while it runs; its automatic
         # full passes took up to 28 ms in a mission (measured). Everything allocated so far
         # (modules, MAVSDK, the core's set-up) is long-lived: freeze it out of the
-        # collector, and during the mission collect only the young generations, once a
-        # second right after a tick (a fraction of a millisecond); a full pass at the end.
+        # collector, and during the mission let only the young generations be collected
+        # (automatically, small and often); one full pass at the end.
         gc.collect()
         gc.freeze()
-        gc.disable()
+        gc_thresholds = gc.get_threshold()
+        gc.set_threshold(gc_thresholds[0], gc_thresholds[1], GC_NO_FULL_PASSES)
         cpu0, wall0 = time.process_time(), self.clock()
         self.t0 = self._mission_t0 if self._mission_t0 is not None else self.clock()
         self._mission_t0 = None
@@ -853,8 +855,6 @@ class Daemon:
                             log.error("t=%.2f %s (logged once)", t, e)
                     self.stats.send_s.append(self.clock() - c0)
                 files.add_row(t, odom.pos_enu_m, yaw_from_quat(odom.q_wb), res, None)
-                if ticks % 50 == 0:            # after the setpoint is out: see gc.freeze
-                    gc.collect(1)
                 if d.progress_every_s and t >= next_progress:
                     log.info("progress t=%6.1f s  %-18s map points %d", t, res.state.name,
                              core.points_total)
@@ -869,7 +869,7 @@ class Daemon:
             end_reason, end_why, action = EndReason.FAULT, "internal error (see the " \
                 "traceback above): Hold", "hold"
         finally:
-            gc.enable()
+            gc.set_threshold(*gc_thresholds)
             self._stats_on = False
             self.stall_guard.arm(False)
             wall = self.clock() - wall0
@@ -937,6 +937,7 @@ class Daemon:
         log.info("mission folder: %s (%d map points; %d durable in map.ply)", folder,
                  core.points_total, files.map.points_written)
         self._mission_log(None)
+        gc.collect()                # the full pass the mission went without
 
     async def _off_loop(self, fn, *args):
         """Run ``fn`` on a worker thread while the loop keeps the systemd watchdog fed."""
