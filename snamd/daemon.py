@@ -252,6 +252,7 @@ class Daemon:
         self._block_next_s = 0.0
         self._mission_t0: float | None = None
         self._stats_on = False
+        self._seen_offboard = False
         self.sample_clock = SampleClock()
         self._n_att_seen = -1
         self._odom_t = 0.0
@@ -675,6 +676,7 @@ class Daemon:
         d = self.d
         link = self.link
         folder = self.fixed_mission_dir or _mission_folder(self.fc)
+        self._seen_offboard = False
         try:
             folder.mkdir(parents=True, exist_ok=True)
             files = MissionFiles(folder)
@@ -759,7 +761,7 @@ class Daemon:
                         "left offboard", "hold"
                     break
                 if tel.mode == Mode.OFFBOARD:
-                    seen_offboard = True
+                    seen_offboard = self._seen_offboard = True
                 elif not seen_offboard and now - self.t0 < OFFBOARD_CONFIRM_S:
                     pass
                 elif not seen_offboard:
@@ -957,7 +959,9 @@ class Daemon:
         """Leave offboard into Hold - unless PX4 is already out of OFFBOARD (the pilot or a
         failsafe took over, or the stall guard's Hold went through): never override them."""
         mode = self.link.tel.mode
-        if mode not in (Mode.OFFBOARD, Mode.UNKNOWN):
+        # the mode comes with PX4's 1 Hz heartbeat: only a mode seen *after* OFFBOARD was
+        # seen is PX4 having left it (right after the entry it still shows the old one)
+        if self._seen_offboard and mode not in (Mode.OFFBOARD, Mode.UNKNOWN):
             log.info("no Hold sent: PX4 is in %s already", mode.value)
             return
         try:

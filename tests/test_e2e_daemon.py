@@ -325,3 +325,50 @@ def test_drone_mode_never_arms_and_starts_on_the_pilots_offboard_switch(tmp_path
     m = _metrics(run)
     assert m["mode"] == "drone" and m["end_reason"] == "stopped", m["end"]
     assert m["end_action"] == "none"
+
+
+def test_a_disarm_mid_mission_ends_it_without_a_command(tmp_path):
+    """The kill switch (a forced disarm in the air): snamd stops commanding at once, sends
+    no Hold and keeps the map."""
+    from pymavlink import mavutil
+
+    run = _start(tmp_path, "disarm")
+    bind = int(run.ap_cmd[run.ap_cmd.index("--bind") + 1].rsplit(":", 1)[1])
+    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{bind}", source_system=255,
+                                     source_component=190)
+    try:
+        _wait_mission_time(run, 8.0)
+        gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                  0, 21196, 0, 0, 0, 0, 0)
+        rc = run.wait(60.0)
+    finally:
+        run.stop_autopilot()
+        gcs.close()
+    assert rc == 0
+    m = _metrics(run)
+    # PX4 reports the disarm in its heartbeat and the touchdown in EXTENDED_SYS_STATE:
+    # whichever comes first ends the mission
+    assert m["end_reason"] == "stopped", m["end"]
+    assert "disarmed" in m["end"] or "on the ground" in m["end"], m["end"]
+    assert m["end_action"] == "none"
+    assert "no Hold sent" not in (run.out / "log.txt").read_text()   # none was even tried
+    assert len(read_ply_points(run.out / "map.ply")) == m["map_points"]
+
+
+def test_a_mission_folder_that_cannot_be_made_is_a_hold_not_a_crash(tmp_path):
+    """A full or read-only card when the mission starts: one error line, Hold, exit 0."""
+    run = DemoRun("box", tmp_path / "nofolder", speed=SPEED, max_time_s=30.0, quiet=True)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    i = run.d_cmd.index("--mission-dir")
+    run.d_cmd[i + 1] = str(blocker / "mission")
+    run.start()
+    try:
+        rc = run.wait(90.0)
+    finally:
+        run.stop_autopilot()
+    assert rc == 0, "\n".join(run.lines[-20:])
+    errors = [ln for ln in run.lines if "not flying the mission: Hold" in ln]
+    assert len(errors) == 1 and "Traceback" not in "\n".join(run.lines)
+    log = (run.simdir / "autopilot.log").read_text()
+    assert "OFFBOARD -> AUTO.LOITER" in log
