@@ -432,7 +432,7 @@ class Daemon:
         self.notifier.status("waiting for a local position")
         while True:
             try:
-                await self._wait(lambda: self._local_position_ok(),
+                await self._wait(self.link.local_position_valid,
                                  d.local_position_timeout_s, "a valid local position")
                 break
             except LinkError as e:
@@ -457,11 +457,6 @@ class Daemon:
             await self._mission()
             self.missions_flown += 1
         return 0
-
-    def _local_position_ok(self) -> bool:
-        p = self.link.tel.pos_ned_m
-        return p is not None and all(math.isfinite(v) for v in p) and \
-            self.link.odometry_age_s() < 0.5 and self.link.tel.n_pos >= 10
 
     async def _sleep_unless_stopped(self, s: float) -> None:
         t_end = self.clock() + s
@@ -769,14 +764,10 @@ class Daemon:
                         f"heartbeats did not show it within {OFFBOARD_CONFIRM_S:g} s"
                     action = "hold"
                     break
-                else:
-                    if self.stall_guard.fired:
-                        end_reason, end_why = EndReason.FAULT, "control loop stalled: left " \
-                            "offboard (Hold)"
-                    else:
-                        end_reason, end_why = EndReason.STOPPED, \
-                            f"flight mode changed to {tel.mode.value}: snamd stopped " \
-                            "commanding; the map is kept"
+                else:       # (a stall was handled above)
+                    end_reason, end_why = EndReason.STOPPED, \
+                        f"flight mode changed to {tel.mode.value}: snamd stopped " \
+                        "commanding; the map is kept"
                     action = "none"
                     break
                 if self.stop_reason:

@@ -365,24 +365,15 @@ class MavlinkLink:
     def connected(self) -> bool:
         return self._system is not None and self._system._system.is_connected()
 
-    async def wait_local_position(self, timeout_s: float, poll_s: float = 0.05,
-                                  min_samples: int = 10) -> None:
-        """Wait for a fresh, finite local position; LinkError on timeout.
+    def local_position_valid(self, min_samples: int = 10) -> bool:
+        """A fresh, finite local position after ``min_samples`` samples.
 
         PX4 streams LOCAL_POSITION_NED only while its estimate is valid, and MAVSDK's
         ``is_local_position_ok`` comes from SYS_STATUS bits whose meaning has moved between
-        versions, so the stream itself is the test (the flag, when set, is logged)."""
-        t_end = self.clock() + timeout_s
-        n0 = self.tel.n_pos
-        while self.clock() < t_end:
-            p = self.tel.pos_ned_m
-            if p is not None and all(math.isfinite(v) for v in p) and \
-                    self.odometry_age_s() < 0.5 and self.tel.n_pos - n0 >= min_samples:
-                log.info("local position valid (health flag %s)",
-                         "set" if self.tel.local_position_ok else "not reported")
-                return
-            await asyncio.sleep(poll_s)
-        raise LinkError(f"no valid local position within {timeout_s:g} s")
+        versions, so the stream itself is the test."""
+        p = self.tel.pos_ned_m
+        return p is not None and all(math.isfinite(v) for v in p) and \
+            self.odometry_age_s() < 0.5 and self.tel.n_pos >= min_samples
 
     # ---- commands
     async def set_setpoint(self, sp: Setpoint) -> None:

@@ -70,6 +70,15 @@ def _start(tmp_path: Path, name: str, max_time_s: float = 60.0, env=None,
     return run
 
 
+def _ground_station(run: DemoRun):
+    """A pymavlink 'pilot' (sysid 255) talking to the sim autopilot's MAVLink port."""
+    from pymavlink import mavutil
+
+    bind = int(run.ap_cmd[run.ap_cmd.index("--bind") + 1].rsplit(":", 1)[1])
+    return mavutil.mavlink_connection(f"udpout:127.0.0.1:{bind}", source_system=255,
+                                      source_component=190)
+
+
 def _metrics(run: DemoRun) -> dict:
     return json.loads((run.out / "metrics.json").read_text())
 
@@ -285,9 +294,7 @@ def test_drone_mode_never_arms_and_starts_on_the_pilots_offboard_switch(tmp_path
     from pymavlink import mavutil
 
     run = _start(tmp_path, "drone", speed=1.0, mode="drone", missions=1)
-    bind = int(run.ap_cmd[run.ap_cmd.index("--bind") + 1].rsplit(":", 1)[1])
-    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{bind}", source_system=255,
-                                     source_component=190)
+    gcs = _ground_station(run)
     mav = mavutil.mavlink
 
     def command(cmd, *params):
@@ -333,9 +340,7 @@ def test_a_disarm_mid_mission_ends_it_without_a_command(tmp_path):
     from pymavlink import mavutil
 
     run = _start(tmp_path, "disarm")
-    bind = int(run.ap_cmd[run.ap_cmd.index("--bind") + 1].rsplit(":", 1)[1])
-    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{bind}", source_system=255,
-                                     source_component=190)
+    gcs = _ground_station(run)
     try:
         _wait_mission_time(run, 8.0)
         gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
