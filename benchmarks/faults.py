@@ -4,7 +4,8 @@ latency and the map points lost. Prints a table and writes benchmarks/results/fa
     .venv/bin/python benchmarks/faults.py [--only NAME ...] [--keep DIR]
 
 The scenarios are the fault-injection tests' own (tests/faults/scenarios.py): the daemon
-process against the sim autopilot process over UDP loopback, box world, sim at 3x. The
+process against the sim autopilot process over UDP loopback, box world, sim at 3x, with
+the drone's reaction timeouts (0.2 s; the tests fly the demo's looser ones). The
 latencies are wall-clock, from the injection (the autopilot's own ``fault:`` log line, or
 this process's clock for a kill or a filled disk) to the daemon's logged reaction and to
 the autopilot's mode change, from the logs' millisecond timestamps: figures of this machine
@@ -192,6 +193,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", nargs="*", default=None, help="scenario keys to run")
     ap.add_argument("--keep", default=None, help="keep the runs' folders here")
     args = ap.parse_args(argv)
+    from snamd.daemon_config import DaemonConfig
+
+    drone = DaemonConfig()          # the latencies a drone would see: its own timeouts
+    S.TIMEOUTS.update(odom_timeout_s=drone.odom_timeout_s, loop_stall_s=drone.loop_stall_s)
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="snamd-faults-"))
     work.mkdir(parents=True, exist_ok=True)
 

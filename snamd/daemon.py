@@ -255,7 +255,7 @@ class Daemon:
         self._seen_offboard = False
         self.sample_clock = SampleClock()
         self._n_att_seen = -1
-        self._odom_t = 0.0
+        self._odom_abs_s = 0.0
         self.missions_flown = 0
         self.last_mission_dir: Path | None = None
         self._log_listener: logging.handlers.QueueListener | None = None
@@ -305,14 +305,26 @@ class Daemon:
     def _odometry_time(self, tel, now: float) -> float:
         """Core time the newest odometry was taken: PX4's own timestamp mapped onto our clock
         (mavlink_io.SampleClock) when it sends one, else its arrival."""
-        arrival = self._core_t(min(tel.t_pos_s, now))
+        sample = self._sample_time(tel, now)
+        if sample is None:
+            return self._core_t(min(tel.t_pos_s, now))
+        return round((sample - self.t0 * self.scale) * 1000.0) / 1000.0
+
+    def _sample_time(self, tel, now: float) -> float | None:
+        """The newest attitude sample's time on our monotonic clock (x time_scale, the
+        autopilot's time base), or None when PX4 sends no timestamp.
+
+        Fed on every tick of every phase (take-off, hover, waiting for the pilot, mission),
+        so the clock's window has settled when a mission starts: restarted at the mission
+        start, its first offsets were the arrival jitter, a 20 ms interval read 11 ms and
+        the residual's first difference nearly doubled."""
         if tel.t_att_px4_s is None:
-            return arrival
+            return None
         if tel.n_att != self._n_att_seen:
             self._n_att_seen = tel.n_att
-            self._odom_t = self.sample_clock.update(tel.t_att_px4_s,
-                                                    self._core_t(min(tel.t_att_s, now)))
-        return self._odom_t
+            self._odom_abs_s = self.sample_clock.update(tel.t_att_px4_s,
+                                                        min(tel.t_att_s, now) * self.scale)
+        return self._odom_abs_s
 
     async def _ticks(self):
         """Yield once per control period, scheduled on t0 + k*period (no drift)."""
@@ -338,6 +350,7 @@ class Daemon:
             self.stall_guard.tick()
             self.watchdog.tick_advanced(now)
             self.watchdog.maybe_ping(now)
+            self._sample_time(self.link.tel, now)
             yield now
 
     # ------------------------------------------------------------------ logging
@@ -738,8 +751,6 @@ class Daemon:
         cpu0, wall0 = time.process_time(), self.clock()
         self.t0 = self._mission_t0 if self._mission_t0 is not None else self.clock()
         self._mission_t0 = None
-        self.sample_clock = SampleClock()      # its offsets are in this mission's time base
-        self._n_att_seen = -1
         t = 0.0
         down_since: float | None = None
         self._stats_on = True

@@ -12,7 +12,9 @@ machine turns that into the contact normal ``C_n`` (the body side the obstacle i
    horizontal thrust. ``a`` is the finite difference of the reported velocity between two
    odometry samples, which is the *mean* acceleration over that interval; the thrust is
    therefore averaged over the same interval (trapezoid) so the two terms line up in time.
-   A first-order low-pass (``accel_lowpass_hz``) tames the differentiation noise.
+   A first-order low-pass (``accel_lowpass_hz``) tames the differentiation noise; it starts
+   from zero force (a mission starts in free air), so its first outputs are not one raw
+   finite difference.
 
 2. **Arm springs**: a propeller guard is a circle, so a frictionless contact force on it
    acts through its centre and its moment about the hinge is ``L (t . F)`` (see
@@ -185,11 +187,13 @@ class OdometryResidual:
         thrust = 0.5 * (self._thrust_from_axis(axis_now, a[2])
                         + self._thrust_from_axis(axis_prev, a[2]))
         f = self.m * a[:2] - thrust
-        if self._f is None:
-            self._f = f
-        else:
-            alpha = 1.0 - math.exp(-2.0 * math.pi * self.fc_hz * dt)
-            self._f = self._f + alpha * (f - self._f)
+        # the low-pass starts from "no external force": a mission starts hovering in free
+        # air, and the first difference (taken before the sample clock and the autopilot's
+        # setpoint response have settled) is the noisiest of all - taken raw it once read
+        # 1.9 N at the second tick and started a traversal of a wall that was not there
+        f_prev = np.zeros(2) if self._f is None else self._f
+        alpha = 1.0 - math.exp(-2.0 * math.pi * self.fc_hz * dt)
+        self._f = f_prev + alpha * (f - f_prev)
         return self._f
 
 

@@ -63,9 +63,11 @@ def _wait_mission_time(run: DemoRun, t_s: float, timeout_s: float = 90.0) -> Non
 
 def _start(tmp_path: Path, name: str, max_time_s: float = 60.0, env=None,
            world: str = "box", speed: float = SPEED, **over) -> DemoRun:
+    # the demo's reaction timeouts (0.5 s odometry, 0.35 s stall), not the drone's 0.2 s:
+    # this VM descheduling a process for 0.23 s ended a run on "odometry stale" before its
+    # fault; the reactions themselves are the same code (tests/test_safety.py times them)
     run = DemoRun(world, tmp_path / name, speed=speed, max_time_s=max_time_s, quiet=True,
-                  daemon_overrides={"progress_every_s": 1.0, "odom_timeout_s": 0.2,
-                                    "loop_stall_s": 0.2, **over}, env=env)
+                  daemon_overrides={"progress_every_s": 1.0, **over}, env=env)
     run.start()
     return run
 

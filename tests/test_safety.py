@@ -186,3 +186,43 @@ def test_setpoint_is_kept_near_the_vehicle_and_feedforwards_are_bounded():
     assert v.setpoint.vel_ff_enu_m_s == (0.0, 0.0, 0.0)
     ok = g.apply(_sp(0.2, 0.1, acc=(1.0, 0.0, 0.0)), vehicle_pos_enu_m=(0.0, 0.0, 0.7))
     assert not (ok.offset_capped or ok.ff_capped or ok.fenced or ok.step_capped)
+
+
+def test_daemon_odometry_times_are_settled_at_the_mission_start():
+    """The daemon feeds its sample clock in every phase, so the first mission samples are
+    spaced as PX4 took them (20 ms), not by their arrival jitter: restarted at the mission
+    start, an early sample's offset was its delay and a 20 ms interval read 11 ms, which
+    nearly doubled the odometry residual's first difference (a false contact at take-off)."""
+    import random
+    import types
+
+    from snamd.daemon import Daemon
+    from snamd.daemon_config import daemon_config_from_dict
+    from snamd.mavlink_io import Telemetry
+    from snamd.sdnotify import SdNotifier
+
+    scale = 3.0                                # the sim at 3x: PX4's clock is sim time
+    now = [500.0]
+    tel = Telemetry()
+    link = types.SimpleNamespace(tel=tel)
+    fc = daemon_config_from_dict({"daemon": {"mode": "sim", "time_scale": scale}})
+    d = Daemon(fc, notifier=SdNotifier({}), link=link, clock=lambda: now[0])
+    rng = random.Random(1)
+    times = []
+    t_mission = None
+    for k in range(300):                       # 2 s of hover, then the mission
+        remote = 40.0 + 0.02 * k               # PX4 boot time (sim s), every 20 ms sim
+        now[0] = 500.0 + remote / scale + 0.002 + rng.uniform(0.0, 0.005)  # jittery links
+        if 100 <= k < 103:                     # the mission's set-up (files, a full GC):
+            # three samples held back, then delivered together
+            now[0] = 500.0 + (40.0 + 0.02 * 102) / scale + 0.03 + 0.001 * (k - 100)
+        tel.t_att_px4_s, tel.t_att_s, tel.t_pos_s = remote, now[0], now[0]
+        tel.n_att += 1
+        if k == 100:
+            d.t0, t_mission = now[0], remote
+        if t_mission is None:
+            d._sample_time(tel, now[0])        # what every tick of take-off and hover does
+        else:
+            times.append(d._odometry_time(tel, now[0]))
+    steps = np.diff(times[:20])
+    np.testing.assert_allclose(steps, 0.02, atol=0.0011)       # the 1 ms core-time grid

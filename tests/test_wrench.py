@@ -96,7 +96,7 @@ def test_residual_of_a_point_mass_is_the_external_force(yaw, rate_hz, a_z):
         r = res.update(odom(t, (v_xy[0], v_xy[1], a_z * t), thrust, yaw))
         if k == 0:
             assert r is None                                      # needs two samples
-        else:
+        elif t > 0.1:                         # the low-pass has left its zero-force start
             out.append(r.copy())
     out = np.array(out)
     err = np.linalg.norm(out - f_ext, axis=1) / np.linalg.norm(f_ext)
@@ -148,8 +148,23 @@ def test_pushing_a_wall_residual_is_minus_the_horizontal_thrust(yaw):
     res = OdometryResidual(M, WrenchConfig())
     for k in range(20):
         r = res.update(odom(k * 0.02, (0.0, 0.0, 0.0), hover_thrust(thrust_xy), yaw))
-        if k:
-            np.testing.assert_allclose(r, -thrust_xy, atol=1e-9)
+        if k > 10:                            # 0.2 s: the low-pass has left zero
+            np.testing.assert_allclose(r, -thrust_xy, atol=1e-3)
+
+
+def test_residual_starts_from_no_force_not_from_one_raw_difference():
+    """A mission starts in free air: the first (noisiest) difference is low-passed from
+    zero, not taken whole. A spurious 2 N read at the second tick once started a wall
+    traversal at the take-off point."""
+    cfg = WrenchConfig()
+    res = OdometryResidual(M, cfg)
+    assert res.update(odom(0.0, (0.0, 0.0, 0.0), hover_thrust((0.0, 0.0)), 0.0)) is None
+    dt = 0.011                            # a short, compressed interval
+    dv = 2.0 * dt / M                     # a 2 N-looking jump in velocity
+    r = res.update(odom(dt, (dv, 0.0, 0.0), hover_thrust((0.0, 0.0)), 0.0))
+    alpha = 1.0 - math.exp(-2.0 * math.pi * cfg.accel_lowpass_hz * dt)
+    np.testing.assert_allclose(r, [2.0 * alpha, 0.0], atol=1e-9)
+    assert np.linalg.norm(r) < 1.0        # well below f_0 (1.5 N)
 
 
 # --------------------------------------------------------------------------- (b) springs

@@ -45,6 +45,12 @@ from snamd.map_writer import read_ply_points  # noqa: E402
 
 SPEED = 3.0
 WORLD = "box"
+# The reaction timeouts the runs fly with. Default: the demo's (snamd/demo.py), which ride
+# out this VM's stalls (its processes are descheduled for 0.1-0.25 s now and then, which
+# ended a 0.2 s run on "odometry stale" before its fault was injected). The benchmark sets
+# the drone's own defaults (daemon_config.DaemonConfig) to measure the latencies a drone
+# would see.
+TIMEOUTS: dict[str, float] = {}
 _STAMP = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ")
 
 
@@ -143,8 +149,8 @@ def start(out: Path, *, max_time_s: float = 24.0, env: dict[str, str] | None = N
     ``mission_dir``: where the daemon writes the mission (default: ``out``, as the demo).
     """
     run = DemoRun(WORLD, out, speed=SPEED, max_time_s=max_time_s, quiet=True,
-                  daemon_overrides={"progress_every_s": 1.0, "odom_timeout_s": 0.2,
-                                    "loop_stall_s": 0.2, **daemon_overrides}, env=env)
+                  daemon_overrides={"progress_every_s": 1.0, **TIMEOUTS,
+                                    **daemon_overrides}, env=env)
     if mission_dir is not None:
         i = run.d_cmd.index("--mission-dir")
         run.d_cmd[i + 1] = str(mission_dir)
