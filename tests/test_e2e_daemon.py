@@ -65,7 +65,8 @@ def _start(tmp_path: Path, name: str, max_time_s: float = 60.0, env=None,
            world: str = "box", speed: float = SPEED, **over) -> DemoRun:
     # the demo's reaction timeouts (0.5 s odometry, 0.35 s stall), not the drone's 0.2 s:
     # this VM descheduling a process for 0.23 s ended a run on "odometry stale" before its
-    # fault; the reactions themselves are the same code (tests/test_safety.py times them)
+    # fault; the reactions are the same code, timed on fake clocks by tests/test_safety.py
+    # (OdometryWatch) and tests/test_mavlink_io.py (StallGuard)
     run = DemoRun(world, tmp_path / name, speed=speed, max_time_s=max_time_s, quiet=True,
                   daemon_overrides={"progress_every_s": 1.0, **over}, env=env)
     run.start()

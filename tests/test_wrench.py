@@ -146,10 +146,10 @@ def test_pushing_a_wall_residual_is_minus_the_horizontal_thrust(yaw):
     """a = 0 while the rotors push into a wall: the wall's force is -T_xy."""
     thrust_xy = rot_body_to_world(yaw) @ np.array([1.3, -0.2])   # pushing forward-right
     res = OdometryResidual(M, WrenchConfig())
-    for k in range(20):
+    for k in range(60):
         r = res.update(odom(k * 0.02, (0.0, 0.0, 0.0), hover_thrust(thrust_xy), yaw))
-        if k > 10:                            # 0.2 s: the low-pass has left zero
-            np.testing.assert_allclose(r, -thrust_xy, atol=1e-3)
+        if k > 40:                            # 0.8 s: the low-pass has left zero
+            np.testing.assert_allclose(r, -thrust_xy, atol=1e-9)
 
 
 def test_residual_starts_from_no_force_not_from_one_raw_difference():
