@@ -373,6 +373,10 @@ class MavPeer:
             self._stream_start = now
         self._last_sp = now
 
+    def offboard_ready(self) -> bool:
+        """PX4's offboard entry rule is met now (what a DO_SET_MODE OFFBOARD would find)."""
+        return self._offboard_ready(time.monotonic())
+
     def _offboard_ready(self, now: float) -> bool:
         return (self._last_sp is not None and self._stream_start is not None
                 and now - self._last_sp < 0.5

@@ -47,7 +47,7 @@ def _run(*args):
 def test_calibrate_arms_writes_the_measured_rest_angles(tmp_path, autopilot):
     mav, arm = autopilot
     cfg = _config(tmp_path, mav, arm)
-    r = _run("--config", str(cfg), "--duration", "1")
+    r = _run("--config", str(cfg), "--duration", "2")
     assert r.returncode == 0, r.stderr + r.stdout
     neutral = yaml.safe_load(cfg.read_text())["vehicle"]["arm_neutral_deg"]
     # the sim's arms read their bias at rest (seed 0: drawn once from N(0, 0.5 deg)); the
@@ -67,7 +67,7 @@ def test_calibrate_arms_dry_run_leaves_the_file(tmp_path, autopilot):
     mav, arm = autopilot
     cfg = _config(tmp_path, mav, arm)
     before = cfg.read_text()
-    r = _run("--config", str(cfg), "--duration", "1", "--dry-run")
+    r = _run("--config", str(cfg), "--duration", "2", "--dry-run")
     assert r.returncode == 0, r.stderr
     assert "dry run" in r.stdout and cfg.read_text() == before
 

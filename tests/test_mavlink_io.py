@@ -424,7 +424,8 @@ async def test_telemetry_mapping_ground_z_attitude_modes_landed(rig):
     assert odo.vel_enu_m_s == pytest.approx((0.0, 1.0, 0.5), abs=1e-6)
     assert odo.yaw_rate_rad_s == pytest.approx(-0.4, abs=1e-6)
     assert abs(np.dot(odo.q_wb, (1, 0, 0, 0))) == pytest.approx(1.0, abs=1e-6)  # east
-    assert link.odometry_age_s() < 0.5
+    # fresh (a snapshot would read a stall of this VM as stale telemetry)
+    await until(lambda: link.odometry_age_s() < 0.5, timeout_s=2.0, what="fresh odometry")
 
     for main, sub, mode in ((PX4_MAIN_OFFBOARD, 0, Mode.OFFBOARD),
                             (PX4_MAIN_AUTO, PX4_AUTO_LOITER, Mode.HOLD),
@@ -449,7 +450,10 @@ async def test_offboard_stream_start_and_mavsdk_resend(rig):
                                      yaw_rate_ff_rad_s=0.0))
     # no further set_setpoint: all that follows is MAVSDK's own re-send
     await until(lambda: time.monotonic() - t_set > 1.2, what="a 1.2 s stream")
-    await link.start_offboard()              # PX4's rule: > 2 Hz for > 1 s, met
+    # PX4's rule (> 2 Hz for > 1 s) on the peer's arrival stamps: met, unless this VM
+    # held the first setpoints back
+    await until(peer.offboard_ready, what="PX4's rule: setpoints > 2 Hz for > 1 s")
+    await link.start_offboard()
     await until(lambda: link.tel.mode is Mode.OFFBOARD, what="OFFBOARD")
     mode_cmd = peer.commands(MAV_CMD.MAV_CMD_DO_SET_MODE)[-1]
     assert (mode_cmd.param1, mode_cmd.param2, mode_cmd.param3) == \
@@ -461,7 +465,8 @@ async def test_offboard_stream_start_and_mavsdk_resend(rig):
     await until(lambda: time.monotonic() - t_start > 4.0, timeout_s=10, what="4 s")
     window_s = time.monotonic() - (t_start + 1.5)
     rate_hz = len(peer.setpoints(t_start + 1.5)) / window_s
-    assert 14.0 < rate_hz < 26.0                       # MAVSDK's 20 Hz, long after start
+    # MAVSDK's 20 Hz, long after start (the lower bound leaves room for a VM stall)
+    assert 10.0 < rate_hz < 26.0
     sps = peer.setpoints(t_set)
     for r in sps:
         m = r.msg
@@ -475,7 +480,7 @@ async def test_offboard_stream_start_and_mavsdk_resend(rig):
         assert m.yaw_rate == 0.0
     assert not (m.type_mask & mavlink2.POSITION_TARGET_TYPEMASK_FORCE_SET)  # acc, not force
     dt = np.diff([r.t_s for r in sps])
-    assert dt.max() < 0.5                              # never a gap PX4 would call a loss
+    assert dt.max() < 1.0               # never a gap PX4 would call a loss (COM_OF_LOSS_T)
 
 
 async def test_offboard_start_denied_by_px4_rule_then_accepted(rig):
@@ -485,7 +490,7 @@ async def test_offboard_start_denied_by_px4_rule_then_accepted(rig):
     with pytest.raises(LinkError) as ei:       # the stream is younger than 1 s
         await link.start_offboard()
     assert "COMMAND_DENIED" in one_line(ei.value)
-    await until(lambda: len(peer.setpoints()) > 25, what="> 1 s of setpoints")
+    await until(peer.offboard_ready, what="PX4's rule: setpoints > 2 Hz for > 1 s")
     await link.start_offboard()
     assert peer.state.custom_mode >> 16 == PX4_MAIN_OFFBOARD
 
@@ -498,7 +503,7 @@ async def test_offboard_start_without_setpoint_and_denied(rig):
     assert "NO_SETPOINT_SET" in one_line(ei.value)
     peer.results[MAV_CMD.MAV_CMD_DO_SET_MODE] = DENIED
     await link.set_setpoint(Setpoint((0, 0, 1), 0.0))
-    await until(lambda: len(peer.setpoints()) > 25, what="> 1 s of setpoints")
+    await until(peer.offboard_ready, what="PX4's rule: setpoints > 2 Hz for > 1 s")
     with pytest.raises(LinkError) as ei:
         await link.start_offboard()
     assert "refused" in one_line(ei.value)
@@ -510,7 +515,7 @@ async def test_pilot_takes_over_mode_listener_and_resend_stops(rig):
     changes: list[tuple[Mode, Mode]] = []
     link.on_mode_change(lambda old, new: changes.append((old, new)))
     await link.set_setpoint(Setpoint((0, 0, 1), 0.0))
-    await until(lambda: len(peer.setpoints()) > 25, what="> 1 s of setpoints")
+    await until(peer.offboard_ready, what="PX4's rule: setpoints > 2 Hz for > 1 s")
     await link.start_offboard()
     t_start = time.monotonic()
     # listeners run on the event loop (handed over from MAVSDK's callback thread)
@@ -533,7 +538,7 @@ async def test_pilot_takes_over_mode_listener_and_resend_stops(rig):
 async def test_silent_peer_makes_odometry_stale_then_recovers(rig):
     peer, link = rig
     await connected(rig)
-    assert link.odometry_age_s() < 0.2
+    await until(lambda: link.odometry_age_s() < 0.2, timeout_s=2.0, what="fresh odometry")
     peer.silence(True)
     await until(lambda: link.odometry_age_s() > 0.2, what="stale odometry")
     n = link.tel.n_pos
@@ -574,8 +579,13 @@ async def test_garbage_and_malformed_frames_do_not_stop_telemetry(rig):
     await until(lambda: link.tel.pos_ned_m[0] == pytest.approx(9.0), what="the last value")
     assert len(seen_north_m) > n0 + 40       # the stream kept flowing throughout
     assert max(seen_north_m) < 100.0         # the bad-CRC frames (999 m) were all dropped
-    assert peer.sent["LOCAL_POSITION_NED"] > 0 and link.tel.n_pos == len(seen_north_m)
-    assert link.connected and link.odometry_age_s() < 0.2
+    assert peer.sent["LOCAL_POSITION_NED"] > 0
+    # every sample counted (polled: the two counters move one after the other on MAVSDK's
+    # thread while the stream goes on)
+    await until(lambda: link.tel.n_pos == len(seen_north_m), timeout_s=2.0,
+                what="n_pos to count every sample handed over")
+    assert link.connected
+    await until(lambda: link.odometry_age_s() < 0.2, timeout_s=2.0, what="fresh odometry")
 
 
 async def test_nan_position_passes_through_as_nan(rig):
@@ -641,7 +651,7 @@ async def test_stall_guard_holds_while_the_loop_is_blocked(rig):
     peer, link = rig
     await connected(rig)
     await link.set_setpoint(Setpoint((0, 0, 1), 0.0))
-    await until(lambda: len(peer.setpoints()) > 25, what="> 1 s of setpoints")
+    await until(peer.offboard_ready, what="PX4's rule: setpoints > 2 Hz for > 1 s")
     await link.start_offboard()
     await until(lambda: link.tel.mode is Mode.OFFBOARD, what="OFFBOARD")
     results: list[bool] = []

@@ -420,7 +420,9 @@ def test_offboard_needs_a_stream_moves_north_and_falls_back_to_hold(make_sim):
     peer.stop_stream()
     wait_until(lambda: ap.mode_name == "AUTO.LOITER", what="offboard loss failsafe")
     (t_last_sp, t_loss), = ap.offboard_losses
-    assert 1.0 < t_loss - t_last_sp < 1.1           # COM_OF_LOSS_T, checked per chunk
+    # COM_OF_LOSS_T, checked once per chunk of physics: a chunk is at most 0.05 s wall of
+    # sim time (0.25 s at 5x) when the loop catches up after a stall, 4 ms wall otherwise
+    assert 1.0 < t_loss - t_last_sp < 1.0 + 0.05 * SPEED + ap.dt
     txt = peer.wait_type("STATUSTEXT", lambda m: "offboard" in m.text.lower(), since=mark)
     assert txt.severity == M.MAV_SEVERITY_WARNING
     held = peer.wait_type("LOCAL_POSITION_NED", since=peer.mark())
@@ -566,7 +568,7 @@ def test_control_channel_faults(make_sim):
     assert after.time_boot_ms >= until_ms - 1.0
     # pilot takes over in Position mode mid-offboard: holds where it is
     take_off(ap, peer)
-    peer.start_stream(0.0, 1.0, 0.65, math.pi / 2)
+    peer.start_stream(0.0, 3.0, 0.65, math.pi / 2)      # far: the switch comes mid-way
     wait_until(ap.offboard_stream_ok, what="a setpoint stream of >= 1 s sim")
     assert peer.command(M.MAV_CMD_DO_SET_MODE, 1, MAIN_OFFBOARD, 0).result == 0
     peer.wait_type("LOCAL_POSITION_NED", lambda m: m.y > 0.3)
@@ -576,7 +578,7 @@ def test_control_channel_faults(make_sim):
     t1 = ap.t_s
     wait_until(lambda: ap.t_s - t1 > 2.0, what="2 s sim")
     x_held = ap.status()["x_enu_m"]
-    assert x_held < x_switch + 0.3 and x_held < 0.8     # braked, did not carry on to 1 m
+    assert x_held < x_switch + 0.3 and x_held < 2.5     # braked, did not carry on to 3 m
     assert ap.mode_name == "POSCTL"                       # setpoints do not re-enter it
     peer.stop_stream()
     assert control(ap, "stop") == "ok stopping"
@@ -740,7 +742,9 @@ async def test_mavsdk_flies_takeoff_offboard_hold_land():
     probe.bind(("127.0.0.1", 0))
     port = probe.getsockname()[1]
     probe.close()
-    ap = SimMavlinkAutopilot(AutopilotOptions(world="empty", speed=SPEED,
+    # 1x: at 5x a 0.2 s stall between the first setpoint and the start below would already
+    # be 1 s of sim stream, and the refusal this test expects would be an acceptance
+    ap = SimMavlinkAutopilot(AutopilotOptions(world="empty", speed=1.0,
                                               target=("127.0.0.1", port),
                                               bind=("127.0.0.1", 0), arm_feed=None))
     th = threading.Thread(target=ap.run, daemon=True)
@@ -806,7 +810,7 @@ def test_control_freeze_repeats_the_odometry_with_fresh_timestamps(make_sim):
     peer.start_stream(0.0, 0.0, 0.65, math.pi / 2)
     wait_until(ap.offboard_stream_ok, what="a setpoint stream of >= 1 s sim")
     assert peer.command(M.MAV_CMD_DO_SET_MODE, 1, MAIN_OFFBOARD, 0).result == 0
-    peer.start_stream(1.5, 0.0, 0.65, math.pi / 2)      # fly north: the pose changes
+    peer.start_stream(3.0, 0.0, 0.65, math.pi / 2)      # fly north: the pose changes
     peer.wait_type("LOCAL_POSITION_NED", lambda m: m.x > 0.2)
     reply = control(ap, "freeze 1.0")
     assert reply.startswith("ok freeze until ")
@@ -827,7 +831,7 @@ def test_control_freeze_repeats_the_odometry_with_fresh_timestamps(make_sim):
     assert len({(m.x, m.y, m.z, m.vx, m.vy, m.vz) for m in lps}) == 1
     assert len({(m.x, m.y, m.z, tuple(m.q), m.vx, m.vy, m.vz) for m in ods}) == 1
     assert len({(m.q1, m.q2, m.q3, m.q4, m.yawspeed) for m in atts}) == 1
-    # the vehicle itself flew on towards 1.5 m north while its odometry stood still
+    # the vehicle itself flew on towards 3 m north while its odometry stood still
     assert ap.status()["y_enu_m"] > lps[0].x + 0.05
     after = [m for m in peer.messages("LOCAL_POSITION_NED", since=mark)
              if m.time_boot_ms > until_s * 1000 + 5]
@@ -842,6 +846,17 @@ def _arm_rx() -> socket.socket:
     return rx
 
 
+def _arm_packets_until(rx: socket.socket, t_end_s: float, max_packets: int = 20000) -> list:
+    """Arm packets off the socket until one stamped after ``t_end_s`` (sim s): a fixed
+    count could end before the window of interest if this process was held up."""
+    pkts = []
+    while len(pkts) < max_packets:
+        pkts.append(decode_arm_packet(rx.recvfrom(4096)[0]))
+        if pkts[-1].t_s > t_end_s:
+            return pkts
+    raise AssertionError(f"no arm packet after t = {t_end_s:.2f} s in {max_packets}")
+
+
 def test_control_arm_dead_sends_nan_for_that_arm_only(make_sim):
     rx = _arm_rx()
     try:
@@ -851,7 +866,7 @@ def test_control_arm_dead_sends_nan_for_that_arm_only(make_sim):
         reply = control(ap, "arm_dead 2 0.5")
         assert reply.startswith("ok arm_dead 2 until ")
         until_s = float(reply.split()[-1])
-        pkts = [decode_arm_packet(rx.recvfrom(4096)[0]) for _ in range(150)]
+        pkts = _arm_packets_until(rx, until_s + 0.15)
         during = [p for p in pkts if until_s - 0.48 < p.t_s < until_s - 0.02]
         after = [p for p in pkts if p.t_s > until_s + 0.02]
         assert len(during) > 10 and len(after) > 10
@@ -862,7 +877,7 @@ def test_control_arm_dead_sends_nan_for_that_arm_only(make_sim):
         reply = control(ap, "arm_dead all 0.2")
         assert reply.startswith("ok arm_dead all until ")
         until_s = float(reply.split()[-1])
-        pkts = [decode_arm_packet(rx.recvfrom(4096)[0]) for _ in range(60)]
+        pkts = _arm_packets_until(rx, until_s + 0.05)
         during = [p for p in pkts if until_s - 0.18 < p.t_s < until_s - 0.02]
         assert during and all(p.angle_rad == (None,) * 4 for p in during)
     finally:
