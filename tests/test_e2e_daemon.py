@@ -8,6 +8,7 @@ must end in the safe reaction with the map intact.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -277,8 +278,11 @@ def test_blocked_loop_leaves_offboard_and_systemd_pings_stop(tmp_path):
     assert any("READY=1" in t for t in msgs)
     pings = [t for t, msg in got if "WATCHDOG=1" in msg]
     assert len(pings) > 5
-    # no ping while the loop was blocked (0.5 s from t_block)
-    assert not [t for t in pings if t_block + 0.25 < t < t_block + 0.45]
+    # no ping while the loop was blocked: a gap of the block's 0.5 s around the signal
+    # (pings are 0.2 s apart otherwise; judged on the pings' own arrival times, as this
+    # process may itself be held up after sending the signal)
+    gaps = [b - a for a, b in itertools.pairwise(pings) if a > t_block - 0.5 and b > t_block]
+    assert gaps and max(gaps) >= 0.45, gaps[:10]
 
 
 def test_replay_of_the_demo_flight_reproduces_its_map_byte_for_byte(box_demo, tmp_path):
