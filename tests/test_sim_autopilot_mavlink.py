@@ -216,6 +216,30 @@ def take_off(ap: SimMavlinkAutopilot, peer: Peer) -> None:
     peer.wait_type("EXTENDED_SYS_STATE", lambda m: m.landed_state == M.MAV_LANDED_STATE_IN_AIR)
 
 
+def set_param(peer: Peer, name: str, value: float) -> None:
+    """PARAM_SET as a ground station does it; returns once the autopilot echoes the value."""
+    mark = peer.mark()
+    peer.send(peer.mav.param_set_encode(1, 1, name.encode(), value, M.MAV_PARAM_TYPE_REAL32))
+    pv = peer.wait_type("PARAM_VALUE", lambda m: m.param_id == name, since=mark)
+    assert pv.param_value == pytest.approx(value)
+
+
+def enter_offboard(ap: SimMavlinkAutopilot, peer: Peer, loss_s: float = 5.0) -> None:
+    """Into OFFBOARD on the peer's stream, for tests that are not about PX4's offboard rules.
+
+    At 5x, 0.1 s wall without a setpoint (this process held up) is the entry rule's 0.5 s
+    gap and 0.2 s is COM_OF_LOSS_T's 1 s: the loss time is raised to ``loss_s`` and the
+    mode command is sent again if a stall broke the stream between the check and it."""
+    set_param(peer, "COM_OF_LOSS_T", loss_s)
+    end = time.monotonic() + WAIT_S
+    while True:
+        wait_until(ap.offboard_stream_ok, what="a setpoint stream of >= 1 s sim")
+        ack = peer.command(M.MAV_CMD_DO_SET_MODE, 1, MAIN_OFFBOARD, 0)
+        if ack.result == M.MAV_RESULT_ACCEPTED:
+            return
+        assert time.monotonic() < end, f"OFFBOARD never accepted (last: {ack})"
+
+
 def local_z(peer: Peer, since: int | None = None) -> float:
     return peer.wait_type("LOCAL_POSITION_NED", since=peer.mark() if since is None else since).z
 
@@ -395,7 +419,9 @@ def test_arming_denied_in_the_air_and_takeoff_denied_disarmed(make_sim):
 
 
 def test_offboard_needs_a_stream_moves_north_and_falls_back_to_hold(make_sim):
-    ap, peer = make_sim()
+    # 1x: PX4's rules themselves are under test, and at 5x a 0.1 s stall of this process
+    # is the entry rule's 0.5 s gap and 0.2 s the 1 s loss
+    ap, peer = make_sim(speed=1.0)
     take_off(ap, peer)
     offboard = (M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAIN_OFFBOARD, 0)
     assert peer.command(*offboard).result == M.MAV_RESULT_DENIED
@@ -404,7 +430,7 @@ def test_offboard_needs_a_stream_moves_north_and_falls_back_to_hold(make_sim):
     peer.send(peer.mav.set_position_target_local_ned_encode(
         0, 1, 1, M.MAV_FRAME_LOCAL_NED, POS_YAW_MASK, 1.0, 0, 0.65, 0, 0, 0, 0, 0, 0, 0, 0))
     assert peer.command(*offboard).result == M.MAV_RESULT_DENIED
-    # +1 m north, heading north, at 50 Hz wall (10 Hz sim) for >= 1 s sim
+    # +1 m north, heading north, at 50 Hz for >= 1 s
     peer.start_stream(1.0, 0.0, 0.65, 0.0)
     wait_until(ap.offboard_stream_ok, what="a setpoint stream of >= 1 s sim")
     assert peer.command(*offboard).result == M.MAV_RESULT_ACCEPTED
@@ -421,8 +447,8 @@ def test_offboard_needs_a_stream_moves_north_and_falls_back_to_hold(make_sim):
     wait_until(lambda: ap.mode_name == "AUTO.LOITER", what="offboard loss failsafe")
     (t_last_sp, t_loss), = ap.offboard_losses
     # COM_OF_LOSS_T, checked once per chunk of physics: a chunk is at most 0.05 s wall of
-    # sim time (0.25 s at 5x) when the loop catches up after a stall, 4 ms wall otherwise
-    assert 1.0 < t_loss - t_last_sp < 1.0 + 0.05 * SPEED + ap.dt
+    # sim time when the loop catches up after a stall, 4 ms wall otherwise
+    assert 1.0 < t_loss - t_last_sp < 1.0 + 0.05 * ap.opts.speed + ap.dt
     txt = peer.wait_type("STATUSTEXT", lambda m: "offboard" in m.text.lower(), since=mark)
     assert txt.severity == M.MAV_SEVERITY_WARNING
     held = peer.wait_type("LOCAL_POSITION_NED", since=peer.mark())
@@ -442,9 +468,7 @@ def test_offboard_velocity_and_height_setpoints(make_sim):
             | M.POSITION_TARGET_TYPEMASK_YAW_IGNORE
             | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
     peer._stream = (M.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0.35, 0.0, 0.3, 0, 0, 0, 0, 0, 0)
-    wait_until(ap.offboard_stream_ok, what="a setpoint stream of >= 1 s sim")
-    ack = peer.command(M.MAV_CMD_DO_SET_MODE, 1, MAIN_OFFBOARD, 0)
-    assert ack.result == M.MAV_RESULT_ACCEPTED
+    enter_offboard(ap, peer)
     yaw0 = ap.status()["yaw_enu_rad"]
     t1 = ap.t_s
     wait_until(lambda: ap.t_s - t1 > 3.0, what="3 s sim")
@@ -569,8 +593,7 @@ def test_control_channel_faults(make_sim):
     # pilot takes over in Position mode mid-offboard: holds where it is
     take_off(ap, peer)
     peer.start_stream(0.0, 3.0, 0.65, math.pi / 2)      # far: the switch comes mid-way
-    wait_until(ap.offboard_stream_ok, what="a setpoint stream of >= 1 s sim")
-    assert peer.command(M.MAV_CMD_DO_SET_MODE, 1, MAIN_OFFBOARD, 0).result == 0
+    enter_offboard(ap, peer)
     peer.wait_type("LOCAL_POSITION_NED", lambda m: m.y > 0.3)
     assert control(ap, "mode posctl") == "ok mode POSCTL"
     x_switch = ap.status()["x_enu_m"]
@@ -609,7 +632,7 @@ def test_truth_records_first_contact_after_offboard(make_sim, tmp_path):
     peer.start_stream(0.0, 1.0, 0.65, math.pi / 2)
     wait_until(ap.offboard_stream_ok, what="a setpoint stream of >= 1 s sim")
     assert ap.first_contact_any_sim_s is None
-    assert peer.command(M.MAV_CMD_DO_SET_MODE, 1, MAIN_OFFBOARD, 0).result == 0
+    enter_offboard(ap, peer)
     wait_until(lambda: ap.first_contact_sim_s is not None, what="contact with the box")
     peer.stop_stream()
     ap.request_stop()
@@ -808,8 +831,7 @@ def test_control_freeze_repeats_the_odometry_with_fresh_timestamps(make_sim):
     ap, peer = make_sim(world="empty", control=("127.0.0.1", 0))
     take_off(ap, peer)
     peer.start_stream(0.0, 0.0, 0.65, math.pi / 2)
-    wait_until(ap.offboard_stream_ok, what="a setpoint stream of >= 1 s sim")
-    assert peer.command(M.MAV_CMD_DO_SET_MODE, 1, MAIN_OFFBOARD, 0).result == 0
+    enter_offboard(ap, peer)
     peer.start_stream(3.0, 0.0, 0.65, math.pi / 2)      # fly north: the pose changes
     peer.wait_type("LOCAL_POSITION_NED", lambda m: m.x > 0.2)
     reply = control(ap, "freeze 1.0")
