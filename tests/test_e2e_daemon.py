@@ -93,8 +93,12 @@ def _ap_status(run: DemoRun) -> dict:
     return json.loads(reply[3:])
 
 
-def _finish(run: DemoRun, timeout_s: float = 90.0) -> int:
+def _control_at(run: DemoRun, t_s: float, command: str, timeout_s: float = 60.0) -> int:
+    """At mission time ``t_s``, ``command`` on the autopilot's control channel; then the
+    daemon's exit code (the autopilot is stopped either way)."""
     try:
+        _wait_mission_time(run, t_s)
+        assert run.control(command).startswith("ok")
         return run.wait(timeout_s)
     finally:
         run.stop_autopilot()
@@ -147,12 +151,7 @@ def test_demo_flies_box_closes_loop_and_matches_lockstep(box_demo, tmp_path):
 
 def test_autopilot_silent_3s_holds_and_keeps_the_map(tmp_path):
     run = _start(tmp_path, "silent")
-    try:
-        _wait_mission_time(run, 12.0)
-        assert run.control("silence 3").startswith("ok")
-        rc = run.wait(60.0)
-    finally:
-        run.stop_autopilot()
+    rc = _control_at(run, 12.0, "silence 3")
     assert rc == 0
     m = _metrics(run)
     assert m["end_reason"] == "fault" and "stale" in m["end"], m["end"]
@@ -186,12 +185,7 @@ def test_pilot_switch_to_position_mode_stops_commanding(tmp_path):
 
 def test_nan_odometry_burst_is_ridden_out_and_logged_once(tmp_path):
     run = _start(tmp_path, "nan", max_time_s=18.0)
-    try:
-        _wait_mission_time(run, 8.0)
-        assert run.control("nan 0.15").startswith("ok")   # 50 ms wall at 3x
-        rc = run.wait(60.0)
-    finally:
-        run.stop_autopilot()
+    rc = _control_at(run, 8.0, "nan 0.15")   # 50 ms wall at 3x
     assert rc == 0
     m = _metrics(run)
     assert m["end_reason"] == "max_time", m["end"]          # the mission went on
@@ -201,12 +195,7 @@ def test_nan_odometry_burst_is_ridden_out_and_logged_once(tmp_path):
 
 def test_long_nan_odometry_holds(tmp_path):
     run = _start(tmp_path, "nanlong")
-    try:
-        _wait_mission_time(run, 8.0)
-        assert run.control("nan 3").startswith("ok")
-        rc = run.wait(60.0)
-    finally:
-        run.stop_autopilot()
+    rc = _control_at(run, 8.0, "nan 3")
     assert rc == 0
     m = _metrics(run)
     assert m["end_reason"] == "fault" and "non-finite" in m["end"], m["end"]

@@ -196,11 +196,19 @@ def _points_after(o: FaultOutcome, t_s: float) -> int:
     return n
 
 
-def _finish(run: DemoRun, timeout_s: float = 90.0) -> int:
+def _fly_with_fault(o: FaultOutcome, out: Path, command: str, inject_at_s: float,
+                    max_time_s: float) -> DemoRun:
+    """A run with ``command`` injected at mission time ``inject_at_s``, flown to its end
+    (the autopilot stopped either way) and collected into ``o``."""
+    run = start(out, max_time_s=max_time_s)
     try:
-        return run.wait(timeout_s)
+        _wait_mission_time(run, inject_at_s)
+        o.t_inject = _inject(run, command)
+        o.rc = run.wait(60.0)
     finally:
         run.stop_autopilot()
+    _collect(o, run)
+    return run
 
 
 # --------------------------------------------------------------------------- scenarios
@@ -210,14 +218,7 @@ def odometry_fault(out: Path, name: str, command: str, reaction_rx: str, *,
                    inject_at_s: float = 10.0, max_time_s: float = 30.0) -> FaultOutcome:
     """A control-channel odometry/link fault that must end in Hold (freeze, silence, nan)."""
     o = FaultOutcome(name, f"'{command}' at t={inject_at_s:g} s")
-    run = start(out, max_time_s=max_time_s)
-    try:
-        _wait_mission_time(run, inject_at_s)
-        o.t_inject = _inject(run, command)
-        o.rc = run.wait(60.0)
-    finally:
-        run.stop_autopilot()
-    _collect(o, run)
+    run = _fly_with_fault(o, out, command, inject_at_s, max_time_s)
     o.t_daemon_reaction = first_time(o.daemon_lines, reaction_rx, o.t_inject)
     o.t_autopilot_reaction = first_time(autopilot_lines(run), r"OFFBOARD -> AUTO\.LOITER",
                                         o.t_inject)
@@ -256,14 +257,7 @@ def arm_fault(out: Path, name: str, command: str, warn_rx: str, *, inject_at_s: 
               max_time_s: float = 24.0) -> FaultOutcome:
     """Arm sensors lost (one or all): the flight continues and the map is still made."""
     o = FaultOutcome(name, f"'{command}' at t={inject_at_s:g} s")
-    run = start(out, max_time_s=max_time_s)
-    try:
-        _wait_mission_time(run, inject_at_s)
-        o.t_inject = _inject(run, command)
-        o.rc = run.wait(60.0)
-    finally:
-        run.stop_autopilot()
-    _collect(o, run)
+    _fly_with_fault(o, out, command, inject_at_s, max_time_s)
     o.t_daemon_reaction = first_time(o.daemon_lines, warn_rx, o.t_inject)
     o.extra["warnings"] = o.count(warn_rx)
     o.extra["points_after_fault"] = _points_after(o, inject_at_s + 1.0)
