@@ -16,6 +16,10 @@ def _fail(msg: str, code: int = 2) -> int:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    from .stop_signals import StopSignals
+
+    # SIGTERM/SIGINT (from here on) end the mission through the core's stop: files written
+    stop = StopSignals().install()
     try:
         from sim_bridge.sim_config import load_sim_config
         from sim_bridge.worlds import WorldError, load_world
@@ -49,7 +53,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
               flush=True)
     try:
         res = run_sim(world, cfg, out, sim_cfg=sim_cfg, seed=args.seed,
-                      max_time_s=args.max_time, progress=progress)
+                      max_time_s=args.max_time, progress=progress,
+                      should_stop=stop.event.is_set)
     except OSError as e:
         return _fail(f"cannot write the mission outputs: {e}", 1)
     from sim_bridge.metrics import format_summary_table
@@ -81,6 +86,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from .stop_signals import StopSignals
+
+    # SIGTERM/SIGINT (from here on; PID 1 in a container has no default action) stop the
+    # daemon's mission (Hold), then the autopilot; the files and the summary follow
+    stop = StopSignals().install()
     try:
         from sim_bridge.metrics import format_summary_table
         from sim_bridge.worlds import WorldError, load_world
@@ -108,9 +118,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     try:
         metrics = run_demo(args.world, out, speed=args.speed, profile=args.profile,
                            config=args.config, seed=args.seed, max_time_s=args.max_time,
-                           quiet=args.quiet, sim_config=args.sim_config)
+                           quiet=args.quiet, sim_config=args.sim_config, stop=stop)
     except (RuntimeError, OSError, ValueError) as e:
         return _fail(f"demo failed: {e}", 1)
+    if metrics is None:
+        print(f"snamd demo: {stop.signame}: stopped before the mission started; "
+              "no mission files", flush=True)
+        return 0
     print(format_summary_table(metrics))
     print(f"outputs in {out}/ (map.ply, map.png, trajectory.csv, metrics.json, "
           f"recording.mcap, log.txt)")

@@ -33,6 +33,7 @@ import numpy as np
 import yaml
 
 from .config import read_config_mapping
+from .stop_signals import StopSignals
 
 DEMO_ODOM_TIMEOUT_S = 0.5
 DEMO_LOOP_STALL_S = 0.35
@@ -146,10 +147,13 @@ class DemoRun:
 
     def start(self) -> None:
         self._ap_log = (self.simdir / "autopilot.log").open("wb")
+        # each child in a process group of its own: a Ctrl-C at the terminal reaches only
+        # this process, which stops the daemon first (Hold, files) and the autopilot after;
+        # had the autopilot got the SIGINT too, the daemon's Hold would go unanswered
         self.ap = subprocess.Popen(self.ap_cmd, stdout=self._ap_log, stderr=subprocess.STDOUT,
-                                   env=self.env)
+                                   env=self.env, process_group=0)
         self.dm = subprocess.Popen(self.d_cmd, stdout=subprocess.PIPE,
-                                   stderr=subprocess.STDOUT, env=self.env)
+                                   stderr=subprocess.STDOUT, env=self.env, process_group=0)
         self._relay = threading.Thread(
             target=_relay, args=(self.dm.stdout, None if self.quiet else sys.stdout, "  ",
                                  self.lines), daemon=True)
@@ -163,14 +167,28 @@ class DemoRun:
             s.sendto(command.encode(), self.control_addr)
             return s.recv(65536).decode(errors="replace")
 
-    def wait(self, timeout_s: float | None = None) -> int:
-        """Wait for the daemon to end its mission; then stop the autopilot."""
+    def wait(self, timeout_s: float | None = None, stop: StopSignals | None = None) -> int:
+        """Wait for the daemon to end its mission; then stop the autopilot.
+
+        ``stop``: this process's SIGTERM/SIGINT flag; its first signal is passed on to the
+        daemon, which ends the mission as on the drone (Hold, files, exit 0)."""
         assert self.dm is not None and self.ap is not None
         if timeout_s is None:
             mission_s = self.max_time_s if self.max_time_s is not None else 600.0
             timeout_s = mission_s / self.speed + 120.0
+        t_end = time.monotonic() + timeout_s
+        forwarded = False
         try:
-            rc = self.dm.wait(timeout=timeout_s)
+            while True:
+                if stop is not None and stop.signame is not None and not forwarded:
+                    forwarded = True
+                    self.dm.send_signal(signal.Signals[stop.signame])
+                try:
+                    rc = self.dm.wait(timeout=min(0.1, max(0.0, t_end - time.monotonic())))
+                    break
+                except subprocess.TimeoutExpired:
+                    if time.monotonic() >= t_end:
+                        raise
         except (subprocess.TimeoutExpired, KeyboardInterrupt) as e:
             self.dm.send_signal(signal.SIGTERM)
             with contextlib.suppress(subprocess.TimeoutExpired):
@@ -239,11 +257,19 @@ class DemoRun:
         return metrics
 
 
-def run_demo(world_arg: str, out: Path, **kw) -> dict[str, Any]:
-    """Fly one demo mission; the final metrics (RuntimeError when the daemon fails)."""
+def run_demo(world_arg: str, out: Path, *, stop: StopSignals | None = None,
+             **kw) -> dict[str, Any] | None:
+    """Fly one demo mission; the final metrics (RuntimeError when the daemon fails).
+
+    ``stop`` (``snamd demo``'s SIGTERM/SIGINT): a signal ends the mission as the daemon
+    ends it on the drone; the metrics and map.png are still made. None: the signal came
+    before the mission started, so there is nothing to write."""
     run = DemoRun(world_arg, out, **kw)
     run.start()
-    rc = run.wait()
+    rc = run.wait(stop=stop)
+    if rc == 0 and stop is not None and stop.signame is not None and \
+            not any("mission started" in line for line in run.lines):
+        return None
     if rc != 0:
         tail = "\n".join(run.lines[-15:])
         raise RuntimeError(f"the daemon exited with code {rc}; its last lines:\n{tail}")

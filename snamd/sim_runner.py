@@ -44,11 +44,17 @@ ProgressFn = Callable[[float, State, int], None]
 def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: int = 0,
             max_time_s: float | None = None, calibration_s: float = 1.0,
             progress: ProgressFn | None = None, progress_every_s: float = 5.0,
-            write_png: bool = True, recorder_factory=None, record: bool = True) -> SimResult:
+            write_png: bool = True, recorder_factory=None, record: bool = True,
+            should_stop: Callable[[], bool] | None = None) -> SimResult:
     """Fly one mission; write map.ply, trajectory.csv, metrics.json (and map.png).
 
     ``record``: also write the flight recording ``recording.mcap`` (snamd.recorder) unless a
     ``recorder_factory(out_dir, cfg)`` is given, which then decides.
+
+    ``should_stop``: polled once per control tick (``snamd sim`` passes its SIGTERM/SIGINT
+    flag, snamd.stop_signals). When it turns true the mission is ended through the core's
+    own stop (end reason ``stopped``, recorded as a stop, as the daemon does), so the next
+    tick releases the mapper's held-back points and every file is written as after any end.
     """
     from sim_bridge.autopilot import EmulatedAutopilot
     from sim_bridge.metrics import compute_mission_metrics
@@ -116,6 +122,7 @@ def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: 
     next_progress = 0.0
     end_reason: EndReason | None = None
     hard_stop = cfg.mission.max_time_s + 5.0
+    stopping = False
     try:
         while True:
             advance()
@@ -128,6 +135,11 @@ def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: 
             odom = dataclasses.replace(latest_odom, t_s=latest_odom.t_s - t0)
             arms = None if latest_arms is None or not veh.has_arm_sensors else \
                 dataclasses.replace(latest_arms, t_s=latest_arms.t_s - t0)
+            if not stopping and should_stop is not None and should_stop():
+                stopping = True
+                events += [(t, e) for e in core.stop(t, EndReason.STOPPED)]
+                if recorder is not None:
+                    recorder.record_stop(t, EndReason.STOPPED)
             res = core.step(t, odom, arms)
             if recorder is not None:
                 recorder.record(t, odom, arms, res)
