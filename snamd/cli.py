@@ -139,6 +139,27 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return calibrate_arms_over_mavlink(args)
 
 
+def cmd_worlds_generate(args: argparse.Namespace) -> int:
+    try:
+        from sim_bridge.worldgen import GenerationError, generate_world, write_world
+    except ImportError as e:  # pragma: no cover - sim extra missing
+        return _fail(f"the world generator needs the 'sim' extra ({e})")
+    if args.seed < 0:
+        return _fail(f"--seed: {args.seed} must be >= 0")
+    try:
+        cfg = load_config(args.config, None)
+        gw = generate_world(args.family, args.seed, cfg.vehicle)
+        path = write_world(gw, args.out)
+    except (ConfigError, GenerationError) as e:
+        return _fail(str(e))
+    except OSError as e:
+        return _fail(f"cannot write {args.out}: {e.strerror or e}", 1)
+    x, y, yaw = gw.data["start"]
+    print(f"{path}: {gw.data['name']} ({gw.params.get('kind', gw.family)}), start "
+          f"[{x:g}, {y:g}] m, yaw {yaw:g} deg")
+    return 0
+
+
 def load_config_for_demo(path: str, profile: str | None) -> None:
     """Validate a user config before two processes are started on it."""
     from .daemon_config import load_daemon_config
@@ -204,6 +225,18 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--max-time", type=float, default=None, help="mission time limit, s")
     d.add_argument("--quiet", action="store_true", help="no progress lines")
     d.set_defaults(func=cmd_demo)
+
+    from sim_bridge.worldgen import FAMILIES
+
+    w = sub.add_parser("worlds", help="generated world files (the suite benchmark's)")
+    wsub = w.add_subparsers(dest="worlds_command", required=True)
+    g = wsub.add_parser("generate", help="write one seeded world of a family")
+    g.add_argument("--family", required=True, choices=FAMILIES)
+    g.add_argument("--seed", type=int, required=True, help="same family + seed, same file")
+    g.add_argument("--out", required=True, help="world YAML file to write")
+    g.add_argument("--config", default=None,
+                   help="snamd YAML config whose vehicle geometry (guards) to plan for")
+    g.set_defaults(func=cmd_worlds_generate)
     return p
 
 
