@@ -283,7 +283,10 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.table_from is not None:
         rows = _read_log(args.table_from)
-        note = f"Table of the flight log `{args.table_from.name}` ({len(rows)} flights)."
+        fams = sorted({r["family"] for r in rows})
+        note = (f"Table of the flight log `{args.table_from}`: {len(rows)} flights "
+                f"({', '.join(fams)}; world seeds {min(r['world_seed'] for r in rows)}-"
+                f"{max(r['world_seed'] for r in rows)}), as far as that run had flown.")
     else:
         fams = [f.strip() for f in args.families.split(",") if f.strip()]
         bad = [f for f in fams if f not in FAMILIES]
