@@ -71,7 +71,6 @@ ROOM_MIN_CLEARANCE_M = 1.0      # between non-adjacent walls: the vehicle must p
 ROOM_CONVEX_DEG = (70.0, 170.0)  # room corners concave seen from inside
 ROOM_REFLEX_DEG = (190.0, 290.0)  # corners convex seen from inside
 ROOM_WALL_THICKNESS_M = 0.05
-ROOM_MAX_STANDOFF_M = 2.0
 MAX_SHAPE_TRIES = 2000
 MAX_START_TRIES = 200
 
@@ -401,8 +400,6 @@ def _place(rng: np.random.Generator, family: str, seed: int, shape: _Shape,
         c, s_ = math.cos(inc), math.sin(inc)
         d = np.array([[c, -s_], [s_, c]]) @ (-n_free)      # into the surface
         standoff = min_clear + float(rng.uniform(*STANDOFF_EXTRA_M))
-        if shape.room:
-            standoff = min(standoff, ROOM_MAX_STANDOFF_M)
         start_local = p - standoff * d
         # world pose: yaw anywhere, start offset from the origin
         yaw_deg = _r(float(rng.uniform(0.0, 360.0)), YAW_DECIMALS) % 360.0
@@ -445,9 +442,7 @@ def _place(rng: np.random.Generator, family: str, seed: int, shape: _Shape,
             e = to_world(shape.vertices_m[1])[0] - to_world(shape.vertices_m[0])[0]
             params["yaw_deg"] = math.degrees(math.atan2(e[1], e[0])) % 360.0
             params["centre_offset_m"] = off
-        if shape.vertices_m.size and not shape.room and family != "round":
-            params["interior_angles_deg"] = interior_angles_deg(shape.vertices_m).tolist()
-        if shape.room:
+        if shape.vertices_m.size and family != "round":     # not an ellipse's 160
             params["interior_angles_deg"] = interior_angles_deg(shape.vertices_m).tolist()
         params.update({
             "incidence_deg": math.degrees(inc),
