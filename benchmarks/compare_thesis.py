@@ -1,22 +1,24 @@
 """SNAM as the thesis flew it (profile thesis) against snamd's (profile snamd), in every
 bundled world of the lock-step simulator.
 
-Each bundled world is flown with both profiles to the profile's own end (loop closure, a
-give-up, or ``mission.max_time_s``, 600 s; the thesis profile has neither loop closure
-nor recovery, so it flies until the time limit). The empty world is flown for 60 s only,
-to report false contacts (Exploration left without an obstacle). The missions run in a
-pool of two worker processes; their output folders go to a temporary folder (``--keep
-DIR`` keeps them: the thesis profile's BlockMapper writes tens of MB per mission).
+Each bundled world is flown with both profiles over ``--seeds`` (default ten, 0-9) to the
+profile's own end (loop closure - the thesis profile's documented stop rule, the thesis'
+"terminated upon reaching back to the initial point of contact" - a give-up, or
+``mission.max_time_s``, 600 s). The empty world is flown for 60 s only, to report false
+contacts (Exploration left without an obstacle). The missions run in a pool of two worker
+processes; their output folders go to a temporary folder (``--keep DIR`` keeps them: the
+thesis profile's BlockMapper writes several MB per mission).
 
 The table (printed, and written as markdown to ``--out``) has one row per world and
-profile, plus the thesis' own published figures for the box (chapter 4.5: 1.231 x 1.019
+profile (each figure the range over the seeds: min..max), plus the thesis' own published
+figures for the box (chapter 4.5: 1.231 x 1.019
 m for 1.22 x 1.0, 96.72 % area accuracy, 0.0134 MB/s) as a reference row. Coverage,
 precision (map points within 5 cm of a true surface) and mean error are from
 sim_bridge.metrics; dimensions and area accuracy are for the rectangular obstacles (the
 minimum-area rectangle of the points assigned to each); contact latency is first true
 touch -> first Tactile Traversal.
 
-Usage: .venv/bin/python benchmarks/compare_thesis.py [--seed 0]
+Usage: .venv/bin/python benchmarks/compare_thesis.py [--seeds 0-9]
        [--out benchmarks/results/compare_thesis.md] [--max-time S] [--keep DIR]
 """
 
@@ -44,8 +46,8 @@ DEFAULT_OUT = ROOT / "benchmarks" / "results" / "compare_thesis.md"
 
 # Thesis chapter 4.5 (box 1.22 x 1.0 m): the published figures
 THESIS_BOX = {
-    "world": "box", "profile": "thesis, published (ch. 4.5)", "end_reason": "-",
-    "loop_closed": None, "flight_time_s": None, "coverage": None, "precision": None,
+    "world": "box", "profile": "thesis, published (ch. 4.5)", "end_reason": "by hand",
+    "loop_closed": None, "flight_time_s": 82.0, "coverage": None, "precision": None,
     "mean_error_m": None,
     "boxes": [{"name": "box", "map_dims_m": [1.231, 1.019], "true_dims_m": [1.22, 1.0],
                "area_accuracy": 0.9672}],
@@ -90,8 +92,56 @@ def fly(job: tuple[str, str, int, float | None, str]) -> dict[str, Any]:
         "coverage": mm["coverage"], "precision": mm["precision"],
         "mean_error_m": mm["mean_error_m"], "boxes": mm["boxes"],
         "bytes_per_s": mm["bytes_per_s"], "contact_latency_s": m["contact_latency_s"],
-        "notes": notes, "wall_s": wall,
+        "notes": notes, "wall_s": wall, "seed": seed, "recoveries": m.get("recoveries", 0),
+        "points": mm["points"], "false_contacts": len(entries),
     }
+
+
+def _span(vals: list[float | None], fmt: Any) -> str:
+    """min..max of the values that exist (one value: itself); '-' if none."""
+    v = [x for x in vals if x is not None]
+    if not v:
+        return "-"
+    lo, hi = fmt(min(v)), fmt(max(v))
+    return lo if lo == hi else f"{lo}..{hi}"
+
+
+def aggregate_cells(rs: list[dict[str, Any]]) -> list[str]:
+    """One table row over the seeds of one world and profile."""
+    r0 = rs[0]
+    ends: dict[str, int] = {}
+    for r in rs:
+        ends[str(r["end_reason"])] = ends.get(str(r["end_reason"]), 0) + 1
+    end = ", ".join(f"{k} {n}/{len(rs)}" for k, n in sorted(ends.items()))
+    loops = sum(1 for r in rs if r["loop_closed"])
+    dims, accs = [], []
+    for i, b in enumerate(r0["boxes"]):
+        t = b["true_dims_m"]
+        got = [r["boxes"][i].get("map_dims_m") for r in rs]
+        label = f"{b['name']} " if len(r0["boxes"]) > 1 else ""
+        long_ = _span([g[0] if g else None for g in got], lambda x: f"{x:.3f}")
+        short = _span([g[1] if g else None for g in got], lambda x: f"{x:.3f}")
+        dims.append(f"{label}{long_} x {short} vs {t[0]:.3f} x {t[1]:.3f}")
+        accs.append(label + _span([r["boxes"][i].get("area_accuracy") for r in rs],
+                                  lambda x: f"{100 * x:.2f} %"))
+    me = [None if r["mean_error_m"] is None else 1000 * r["mean_error_m"] for r in rs]
+    notes = r0["notes"] if r0["world"] == EMPTY_WORLD else \
+        "recoveries: " + _span([float(r["recoveries"]) for r in rs], lambda x: f"{x:.0f}") \
+        + "; points: " + _span([float(r["points"]) for r in rs], lambda x: f"{x:,.0f}")
+    if r0["world"] == EMPTY_WORLD:
+        notes = "false contacts: " + _span([float(r["false_contacts"]) for r in rs],
+                                           lambda x: f"{x:.0f}")
+    return [
+        r0["world"], r0["profile"], end, f"{loops}/{len(rs)}",
+        _span([r["flight_time_s"] for r in rs], lambda x: f"{x:.1f}"),
+        _span([r["coverage"] for r in rs], lambda x: f"{100 * x:.1f} %"),
+        _span([r["precision"] for r in rs], lambda x: f"{100 * x:.1f} %"),
+        _span(me, lambda x: f"{x:.1f}"),
+        "; ".join(dims) or "-", "; ".join(accs) or "-",
+        _span([r["bytes_per_s"] for r in rs], lambda x: f"{x:,.0f}"),
+        _span([r["contact_latency_s"] for r in rs], lambda x: f"{x:.2f}"),
+        notes,
+    ]
 
 
 def _pct(x: float | None, nd: int = 1) -> str:
@@ -122,17 +172,28 @@ def row_cells(r: dict[str, Any]) -> list[str]:
     return [
         r["world"], r["profile"], str(r["end_reason"] or "-"),
         "-" if lc is None else ("yes" if lc else "no"),
-        _num(r["flight_time_s"], ".1f"), _pct(r["coverage"]), _pct(r["precision"]),
+        _num(r["flight_time_s"], ".0f"), _pct(r["coverage"]), _pct(r["precision"]),
         "-" if r["mean_error_m"] is None else f"{1000 * r['mean_error_m']:.1f}",
         dims, acc, _num(r["bytes_per_s"], ",.0f"), _num(r["contact_latency_s"], ".2f"),
         r["notes"],
     ]
 
 
-def markdown_table(rows: list[dict[str, Any]]) -> str:
+def markdown_table(rows: list[dict[str, Any] | list[dict[str, Any]]]) -> str:
+    """Rows: a published row (a dict) or one world/profile's missions over the seeds."""
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-    lines += ["| " + " | ".join(row_cells(r)) + " |" for r in rows]
+    lines += ["| " + " | ".join(row_cells(r) if isinstance(r, dict) else aggregate_cells(r))
+              + " |" for r in rows]
     return "\n".join(lines)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-9' or '0,3,5' -> the seeds."""
+    out: list[int] = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    return out
 
 
 def _git_version() -> str:
@@ -146,7 +207,7 @@ def _git_version() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 0,4,7")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="markdown file to write")
     ap.add_argument("--max-time", type=float, default=None,
                     help="mission time limit for the non-empty worlds, s (default: the "
@@ -161,24 +222,27 @@ def main(argv: list[str] | None = None) -> int:
     wall0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="compare_thesis_") as tmp:
         out_root = str(args.keep) if args.keep else tmp
-        jobs = [(w, p, args.seed, EMPTY_TIME_S if w == EMPTY_WORLD else args.max_time,
-                 out_root) for w in order for p in PROFILES]
-        # the thesis profile flies to the time limit: start those first
+        seeds = parse_seeds(args.seeds)
+        jobs = [(w, p, seed, EMPTY_TIME_S if w == EMPTY_WORLD else args.max_time,
+                 str(Path(out_root) / f"seed{seed}")) for w in order for p in PROFILES
+                for seed in seeds]
+        # the long missions first
         run_order = sorted(jobs, key=lambda j: (j[0] == EMPTY_WORLD, j[1] != "thesis"))
-        results: dict[tuple[str, str], dict[str, Any]] = {}
+        results: dict[tuple[str, str], list[dict[str, Any]]] = {}
         with mp.get_context("spawn").Pool(WORKERS) as pool:
             for r in pool.imap_unordered(fly, run_order):
-                results[(r["world"], r["profile"])] = r
-                print(f"  {r['world']:<12} {r['profile']:<7} {r['end_reason']:<14} "
+                results.setdefault((r["world"], r["profile"]), []).append(r)
+                print(f"  {r['world']:<12} {r['profile']:<7} seed {r['seed']} "
+                      f"{r['end_reason']:<14} "
                       f"{r['flight_time_s']:6.1f} s flown in {r['wall_s']:5.1f} s",
                       flush=True)
     wall = time.perf_counter() - wall0
 
-    rows: list[dict[str, Any]] = []
+    rows: list[dict[str, Any] | list[dict[str, Any]]] = []
     for w in order:
         if w == "box":
             rows.append(THESIS_BOX)
-        rows += [results[(w, p)] for p in PROFILES]
+        rows += [sorted(results[(w, p)], key=lambda r: r["seed"]) for p in PROFILES]
     table = markdown_table(rows)
     cmd = "benchmarks/compare_thesis.py " + " ".join(shlex.quote(a) for a in
                                                      (argv if argv is not None
@@ -188,12 +252,13 @@ def main(argv: list[str] | None = None) -> int:
     doc = "\n".join([
         "# SNAM: thesis profile vs snamd profile (lock-step simulator)",
         "",
-        f"Generated by `{cmd.strip()}`; seed {args.seed}; code {_git_version()}; "
+        f"Generated by `{cmd.strip()}`; seeds {args.seeds}; code {_git_version()}; "
         f"{len(jobs)} missions in {wall:.0f} s wall on {WORKERS} workers.",
         f"Missions end at loop closure, a give-up or the time limit ({limit}); "
         f"`{EMPTY_WORLD}` is flown for {EMPTY_TIME_S:g} s to count false contacts. "
-        "The row *thesis, published* holds the thesis' own figures for its box flight "
-        "(ch. 4.5) for reference.",
+        "Each cell is the range (min..max) over the seeds. The row *thesis, published* "
+        "holds the thesis' own figures for its box flight (ch. 4.5; one real flight, "
+        "stopped by hand after one loop) for reference.",
         "",
         table,
         "",

@@ -183,6 +183,8 @@ class MappingConfig:
     height_m: float = num(0.0, -100.0, 100.0, "z written for planar map points (0 = vehicle z)")
     block_points: int = num(10000, 1, 1000000, "BlockMapper obstacle block")
     corner_block_points: int = num(30000, 1, 1000000, "BlockMapper corner block")
+    rate_hz: float = num(30.0, 1.0, 500.0, "BlockMapper update rate (the thesis' mapping "
+                         "node: 30 Hz)")
 
 
 @dataclass(frozen=True)
@@ -199,17 +201,21 @@ class SnamConfig:
 
 # --------------------------------------------------------------------------- profiles
 
+PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
+
+
+def _profile_overlay(name: str) -> dict[str, Any]:
+    """A bundled profile's overlay on the schema defaults (snamd/profiles/NAME.yaml)."""
+    data = yaml.safe_load((PROFILE_DIR / f"{name}.yaml").read_text())
+    if not isinstance(data, dict):  # pragma: no cover - a packaging error
+        raise ConfigError(f"profiles/{name}.yaml: expected a mapping at the top level")
+    return data
+
+
+# snamd is the schema's defaults; the thesis overlay lives in snamd/profiles/thesis.yaml
 PROFILES: dict[str, dict[str, Any]] = {
     "snamd": {},
-    "thesis": {
-        "filters": {"wrench_filter": "moving_average"},
-        "wrench": {"source": "odometry"},
-        "thresholds": {"f_map_n": 1.51, "turn_max_deg": 180.0},
-        "control": {"advance": "frontier", "turning_mode": "hold", "contact_adm_m": 1.0,
-                    "contact_adm_d": 24.5, "contact_adm_k": 24.5, "force_feedforward": False},
-        "mission": {"recover_enabled": False, "loop_closure_enabled": False},
-        "mapping": {"mapper": "block"},
-    },
+    "thesis": _profile_overlay("thesis"),
 }
 
 

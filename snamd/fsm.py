@@ -236,6 +236,30 @@ class SnamFsm:
         self._lead_pos = None
         self._enter(State.TACTILE_TURNING, t, events, why)
 
+    def _start_thesis_turn(self, inp: FsmInput, pos: np.ndarray, rot: np.ndarray,
+                           events: list[str]) -> None:
+        """Algorithm 2 entered on the yaw-rate spike: yaw at psi_dot_c about *the point*.
+
+        The pseudo-code holds the position setpoint (x_sp(k) = x_sp(k-1)); the text and the
+        box and slot figures have the drone "yaw about that point", tracing an arc round
+        each corner. Holding the world setpoint of the last Traversal tick (d_step ahead
+        along lambda, pressed along C_n) flies the vehicle 0.25 m on past the edge while it
+        yaws: 0.3-0.5 m out from the box at every corner in our simulator. The figures win:
+        the setpoint is held in the frame that yaws about the point of the face in front of
+        the centre (the bounding-box edge, ``bbox_half_m`` along C_n: Figure 14's 0.21 m),
+        so the centre orbits that point at the commanded yaw rate. In free space (no face
+        yet, a spike in Exploration) the point is the centre itself: a turn on the spot.
+        """
+        sign = math.copysign(1.0, inp.yaw_rate_rad_s)
+        reach = self.cfg.vehicle.bbox_half_m if self.cn is not None else 0.0
+        cn_w = rot @ AXES[self.cn or "+X"]
+        self._pivot_w = pos + reach * cn_w
+        self._pivot_rb = rot.T @ (pos - self._pivot_w)
+        self._start_turning(inp.t_s, sign, events, "yaw rate above psi_dot_0")
+        # the turn's yaw starts from the measured yaw, the frame of _pivot_rb
+        self.turn_yaw = self.yaw_adm.value_unwrapped + angle_diff(
+            inp.yaw_rad, self.yaw_adm.value_unwrapped)
+
     def _start_recover(self, t: float, pos: np.ndarray, yaw: float, events: list[str],
                        why: str, skip: bool = False) -> None:
         """Back away from the wall (along -C_n of the last face followed a while), then
@@ -331,8 +355,7 @@ class SnamFsm:
             yaw_rate_hit = abs(inp.yaw_rate_rad_s) > th.yaw_rate_turn_rad_s
             cn = contact_normal_from_force(f, th.f_contact_n)
             if self.thesis_turning and yaw_rate_hit:
-                self._start_turning(inp.t_s, math.copysign(1.0, inp.yaw_rate_rad_s), events,
-                                    "yaw rate above psi_dot_0")
+                self._start_thesis_turn(inp, pos, rot, events)
             elif cn is not None:
                 if self.first_contact_xy is None:
                     self.first_contact_xy = pos.copy()
@@ -467,8 +490,7 @@ class SnamFsm:
         settled = inp.t_s - self.t_state >= th.contact_settle_s
         if self.thesis_turning:
             if abs(inp.yaw_rate_rad_s) > th.yaw_rate_turn_rad_s:
-                self._start_turning(inp.t_s, math.copysign(1.0, inp.yaw_rate_rad_s), events,
-                                    "yaw rate above psi_dot_0")
+                self._start_thesis_turn(inp, pos, rot, events)
                 return
         else:
             # The face ends in two steps. With arm sensors the leading guard leaves it first,
@@ -678,7 +700,10 @@ class SnamFsm:
                 self._bumpless(pos, rot)
             elif self.turned_rad >= math.radians(th.turn_max_deg):
                 self._start_traversal(inp.t_s, self.cn or "+X", events, "turn limit")
-            # position held (x_sp(k) = x_sp(k-1))
+            else:
+                # x_sp(k) = x_sp(k-1) in the frame that yaws about the point: the vehicle
+                # turns about the face point it was released from (see _start_thesis_turn)
+                self.sp_xy = self._pivot_w + rot_body_to_world(self.turn_yaw) @ self._pivot_rb
             return
         f_n = -float(f @ AXES[self.cn])
         if self.turned_rad >= math.radians(th.turn_min_deg):

@@ -355,61 +355,175 @@ def _block_points(n: int, size: tuple[float, float, float], rng: np.random.Gener
 
 
 class BlockMapper:
-    BLOCK = (0.25, 0.08, 0.5)      # length along the wall, thickness along C_n, height
-    OFFSET_M = 0.21                # obstacle block centre along C_n (bounding-box edge)
-    CORNER_OFFSET_M = 0.417        # corner block centre along the bisector
+    """The thesis' Algorithm 4: blocks of points on the wall the vehicle presses on.
 
-    def __init__(self, geom: VehicleGeometry, cfg: MappingConfig, seed: int = 0):
+    What the thesis leaves open, or says differently from its box and corner figures, and
+    what is done here (the figures of real flights win):
+
+    * **Where an obstacle block lies.** The text: "added ... in the direction of the
+      obstacle at an offset of 0.21 m" (the CAD bounding box's edge, Figure 14). A block
+      *centred* there straddles the wall and makes every side of a box 8 cm (a block's
+      thickness) too long, where the thesis measured its box from the map to +0.9 % and
+      +1.9 %. So the block's wall-side face is on the bounding-box edge, and the block
+      (0.25 x 0.08 x 0.5 m, 10,000 points) lies behind the wall, oriented on the body axes.
+    * **How often.** The mapping node runs at 30 Hz (``rate_hz``; chapter 5); a block is
+      added when the vehicle has moved a block length along the wall since the last one, so
+      the map is the continuous band of Figure 22 and grows with wall length.
+    * **When.** Only while the obstacle is where C_n says (the force along C_n is at least
+      half of it) and the vehicle holds its heading on the wall (C_n in the world steady to
+      ``SETTLE_DEG`` over ``SETTLE_S``): while Tactile Turning yaws round a corner the body's
+      C_n sweeps the world, and blocks stamped along it stick out diagonally.
+    * **Corner blocks.** The text inserts the 30,000-point right-angled block 0.417 m along
+      the bisector of the two C_n when lambda changes, i.e. wherever the vehicle happens to
+      be mid-turn; the figures show it *on* the corner, its arms along both faces. So lambda
+      is compared in the world frame (a Tactile Turn keeps the body's lambda and turns the
+      world's), the corner is the intersection of the old face's line and the new one's
+      (each the bounding-box edge in front of the vehicle, averaged over the face), and the
+      L (two bars 1.5 block lengths long, 0.08 m thick behind the faces) has its vertex
+      there. The last obstacle block of a face is held until the corner is known and cut
+      at it, and the new face's blocks start at it, so no block reaches past a corner.
+    """
+
+    BLOCK = (0.25, 0.08, 0.5)      # length along the wall, thickness along C_n, height
+    OFFSET_M = 0.21                # CG to the bounding-box edge along C_n (Figure 14)
+    CORNER_ARM = 1.5               # corner-block arm length, in block lengths
+    SETTLE_DEG = 3.0
+    SETTLE_S = 0.5
+    FACE_DEG = 10.0                # a block is laid only this close to the face's normal
+    CORNER_DEG = 45.0              # a new face: its normal this far from the old one
+
+    def __init__(self, geom: VehicleGeometry, cfg: MappingConfig, seed: int = 0,
+                 control_rate_hz: float = 50.0):
         self.cfg = cfg
         rng = np.random.default_rng(seed)
+        # local frame of a block: x along the wall, y from the wall into the obstacle, z up
         self.block = _block_points(cfg.block_points, self.BLOCK, rng)
-        # corner block: an L of two bars meeting at its local origin, arms along -x and -y,
-        # 1.5 block lengths each (30,000 points at about the obstacle block's density)
+        self.block[:, 1] += self.BLOCK[1] / 2
         n_half = cfg.corner_block_points // 2
-        arm_len = 1.5 * self.BLOCK[0]
-        a = _block_points(n_half, (arm_len, self.BLOCK[1], self.BLOCK[2]), rng)
-        a[:, 0] -= arm_len / 2
-        b = _block_points(cfg.corner_block_points - n_half,
-                          (self.BLOCK[1], arm_len, self.BLOCK[2]), rng)
-        b[:, 1] -= arm_len / 2
-        self.corner_block = np.vstack([a, b])
+        arm = self.CORNER_ARM * self.BLOCK[0]
+        self._bar_a = _block_points(n_half, (arm, self.BLOCK[1], self.BLOCK[2]), rng)
+        self._bar_b = _block_points(cfg.corner_block_points - n_half,
+                                    (arm, self.BLOCK[1], self.BLOCK[2]), rng)
+        for bar in (self._bar_a, self._bar_b):
+            bar[:, 0] += arm / 2           # 0..arm along the wall from the corner
+            bar[:, 1] += self.BLOCK[1] / 2
+        self._tick_s = 1.0 / control_rate_hz
+        self._phase_s = 0.0
+        self._recent: list[float] = []     # world angle of C_n at the last updates
+        self._face: tuple[np.ndarray, np.ndarray] | None = None   # (normal, along), world
+        self._face_c: list[float] = []     # wall offsets along the normal (for its line)
+        self._face_lo: float | None = None  # blocks start here along the face (a corner)
+        self._held: np.ndarray | None = None    # last block, waiting for the face's end
         self.last_xy: np.ndarray | None = None
 
     def flush(self) -> np.ndarray:
-        """Nothing is held back: blocks are mapped as they are placed."""
-        return np.zeros((0, 3))
+        """The last block of the last face (no corner came to cut it)."""
+        out = self._held if self._held is not None else np.zeros((0, 3))
+        self._held = None
+        return out
+
+    def _due(self) -> bool:
+        """The 30 Hz mapping node, fed at the control rate."""
+        self._phase_s += self._tick_s
+        period = 1.0 / self.cfg.rate_hz
+        if self._phase_s + 1e-9 < period:
+            return False
+        self._phase_s -= period
+        return True
 
     def update(self, *, pos_enu_m, yaw_rad, f_body_n, guard_f_body_n, bend_rad,
                contact_normal_body=None, corner=False, prev_contact_normal_body=None,
                move_dir_body=None, face_id=None, guard_normal_body=None) -> np.ndarray:
-        if contact_normal_body is None:
+        if not self._due() or contact_normal_body is None or move_dir_body is None:
+            return np.zeros((0, 3))
+        cn_b = np.asarray(contact_normal_body, float)
+        f_b = np.asarray(f_body_n, float)
+        if -float(f_b @ cn_b) < 0.5 * float(np.linalg.norm(f_b)):
+            self._recent = []              # the obstacle is not on the C_n side
             return np.zeros((0, 3))
         pos = np.asarray(pos_enu_m, float).copy()
         if self.cfg.height_m != 0.0:
             pos[2] = self.cfg.height_m
-        cn = np.asarray(contact_normal_body, float)
-        if corner and prev_contact_normal_body is not None:
-            pcn = np.asarray(prev_contact_normal_body, float)
-            bis = cn + pcn
-            if np.linalg.norm(bis) < 1e-9:
-                return np.zeros((0, 3))
-            bis /= np.linalg.norm(bis)
-            # local x -> new C_n, local y -> old C_n: the bar along local -x lies on the old
-            # wall running away from the corner, the bar along local -y on the new wall
-            pts = self.corner_block
-            local = pts[:, :1] * cn[None, :] + pts[:, 1:2] * pcn[None, :]
-            body = np.hstack([local + self.CORNER_OFFSET_M * bis, pts[:, 2:3]])
-            self.last_xy = pos[:2].copy()
-            return _to_world(pos, yaw_rad, body)
-        if self.last_xy is not None and np.linalg.norm(pos[:2] - self.last_xy) < self.BLOCK[0]:
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        rot = np.array([[c, -s], [s, c]])
+        n_w = rot @ cn_b
+        u_w = rot @ np.asarray(move_dir_body, float)
+        ang = math.atan2(n_w[1], n_w[0])
+        self._recent.append(ang)
+        n_keep = max(2, round(self.SETTLE_S * self.cfg.rate_hz))
+        self._recent = self._recent[-n_keep:]
+        spread = max(abs(math.remainder(a - ang, math.tau)) for a in self._recent)
+        if len(self._recent) < n_keep or spread > math.radians(self.SETTLE_DEG):
             return np.zeros((0, 3))
+        wall = pos[:2] + self.OFFSET_M * n_w
+        out: list[np.ndarray] = []
+        if self._face is None:
+            self._face = (n_w, u_w)
+        else:
+            dev = math.degrees(abs(math.remainder(
+                ang - math.atan2(self._face[0][1], self._face[0][0]), math.tau)))
+            if dev > self.CORNER_DEG:
+                out += self._corner(n_w, u_w, wall, pos[2])
+            elif dev > self.FACE_DEG:
+                return np.zeros((0, 3))
+        n0, u0 = self._face
+        self._face_c.append(float(wall @ n0))
+        s_now = float(pos[:2] @ u0)
+        if self.last_xy is not None and abs(s_now - float(self.last_xy @ u0)) < self.BLOCK[0]:
+            return np.vstack(out) if out else np.zeros((0, 3))
         self.last_xy = pos[:2].copy()
-        along = np.array([-cn[1], cn[0]])         # the wall's direction in the body frame
+        # the block: the wall's direction along the body axis across C_n, lambda's sense
+        along_b = np.array([-cn_b[1], cn_b[0]])
+        if float(along_b @ np.asarray(move_dir_body, float)) < 0:
+            along_b = -along_b
         pts = self.block
-        local = pts[:, :1] * along[None, :] + pts[:, 1:2] * cn[None, :]
-        body = np.hstack([local + self.OFFSET_M * cn, pts[:, 2:3]])
-        return _to_world(pos, yaw_rad, body)
+        body = pts[:, :1] * along_b[None, :] + (self.OFFSET_M + pts[:, 1:2]) * cn_b[None, :]
+        blk = _to_world(pos, yaw_rad, np.hstack([body, pts[:, 2:3]]))
+        if self._face_lo is not None:
+            blk = blk[blk[:, :2] @ u0 >= self._face_lo]
+        if self._held is not None:
+            out.append(self._held)
+        self._held = blk
+        return np.vstack(out) if out else np.zeros((0, 3))
+
+    def _corner(self, n1: np.ndarray, u1: np.ndarray, wall1: np.ndarray, z: float
+                ) -> list[np.ndarray]:
+        """lambda turned in the world: the L on the two faces' corner; a new face."""
+        n0, u0 = self._face
+        c0 = float(np.mean(self._face_c)) if self._face_c else None
+        out: list[np.ndarray] = []
+        m = np.array([n0, n1])
+        if c0 is not None and abs(np.linalg.det(m)) > 0.3:
+            e = np.linalg.solve(m, np.array([c0, float(wall1 @ n1)]))
+            if self._held is not None:
+                out.append(self._held[self._held[:, :2] @ u0 <= float(e @ u0)])
+                self._held = None
+            t = self.BLOCK[1]
+            # a concave corner (the new face ahead) leaves the L's outer square open:
+            # the old bar runs on through it, behind the new face
+            ext = t if float(n1 @ u0) > 0.5 else 0.0
+            a = self._bar_a.copy()
+            a[:, 0] = a[:, 0] * (self.CORNER_ARM * self.BLOCK[0] + ext) / (
+                self.CORNER_ARM * self.BLOCK[0]) - ext
+            xy_a = e + (-a[:, :1]) * u0[None, :] + a[:, 1:2] * n0[None, :]
+            b = self._bar_b
+            xy_b = e + b[:, :1] * u1[None, :] + b[:, 1:2] * n1[None, :]
+            for xy, bar in ((xy_a, a), (xy_b, b)):
+                out.append(np.hstack([xy, (z + bar[:, 2])[:, None]]))
+            self._face_lo = float(e @ u1) + self.CORNER_ARM * self.BLOCK[0]
+            self.last_xy = None
+        elif self._held is not None:
+            out.append(self._held)
+            self._held = None
+            self._face_lo = None
+        self._face = (n1, u1)
+        self._face_c = []
+        return out
 
 
-def make_mapper(geom: VehicleGeometry, cfg: MappingConfig) -> ContactMapper | BlockMapper:
-    return BlockMapper(geom, cfg) if cfg.mapper == "block" else ContactMapper(geom, cfg)
+def make_mapper(geom: VehicleGeometry, cfg: MappingConfig, control_rate_hz: float = 50.0
+                ) -> ContactMapper | BlockMapper:
+    """The profile's mapper; ``control_rate_hz`` is how often the core calls it."""
+    if cfg.mapper == "block":
+        return BlockMapper(geom, cfg, control_rate_hz=control_rate_hz)
+    return ContactMapper(geom, cfg)
