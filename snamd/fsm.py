@@ -17,11 +17,23 @@ disagree, the text and the lab's behaviour win, and it is said here):
 
 * Exploration (Alg. 1): setpoint d_step ahead along the exploration line, lateral offset
   held; the yaw-rate test comes before the force test, as in the pseudo-code.
-* Tactile Turning (Alg. 2): position held, yaw setpoint ramped at psi_dot_c in the direction
-  of the yaw-rate spike (fixed at entry: re-testing ``psi_dot > psi_dot_0`` every tick as
-  the pseudo-code does would reverse the turn on the second tick, since the commanded
-  0.26 rad/s is below the 0.4 rad/s threshold). It ends above f_psi0 or after about
-  180 deg (the text; the lab's code stopped at about 80 deg).
+* Tactile Turning (Alg. 2): yaw setpoint ramped at psi_dot_c in the direction of the
+  yaw-rate spike (fixed at entry: re-testing ``psi_dot > psi_dot_0`` every tick as the
+  pseudo-code does would reverse the turn on the second tick, since the commanded
+  0.26 rad/s is below the 0.4 rad/s threshold), the position setpoint held *in the frame
+  that yaws about the face point in front of the centre* (the text and the box figures:
+  the drone "yaws about that point"; the pseudo-code's world-fixed x_sp(k) = x_sp(k-1)
+  keeps the last Traversal setpoint, d_step past the edge, and swung the simulated
+  vehicle 0.3-0.5 m out at every corner; see ``_start_thesis_turn``). It ends above
+  f_psi0 or after about 180 deg (the text; the lab's code stopped at about 80 deg: tried,
+  it hands over to Traversal while the vehicle still yaws, whose spike starts a second,
+  counter-clockwise turn away from the box). In our physics a turn ends by the 180 deg
+  limit, not by f_psi0: the pivot keeps the vehicle on the next face with PX4's ~2 N/m
+  position loop, 0.1-0.7 N, below f_psi0 = 1.6 N; Traversal's C_n then switches to the
+  next face as at a concave corner (the wall is beside it after 180 deg).
+* Stop rule (the thesis "stopped by hand after one loop"; ch. 4.5: "upon reaching back to
+  the initial point of contact the navigation algorithm is terminated"): the loop-closure
+  test snamd uses (``mission.loop_closure_enabled`` in snamd/profiles/thesis.yaml).
 * Tactile Traversal (Alg. 3): C_n updated only from a force along the lambda axis from a
   new wall *ahead* (a concave corner; the pseudo-code's test of the other sign is dropped,
   see ``_traverse``), lambda from the table, setpoint d_step along lambda
@@ -259,6 +271,7 @@ class SnamFsm:
         # the turn's yaw starts from the measured yaw, the frame of _pivot_rb
         self.turn_yaw = self.yaw_adm.value_unwrapped + angle_diff(
             inp.yaw_rad, self.yaw_adm.value_unwrapped)
+        self.sp_xy = self._pivot_w + rot_body_to_world(self.turn_yaw) @ self._pivot_rb
 
     def _start_recover(self, t: float, pos: np.ndarray, yaw: float, events: list[str],
                        why: str, skip: bool = False) -> None:

@@ -113,7 +113,10 @@ def test_both_profiles_load_and_differ_exactly_where_documented():
     assert t.wrench.source == "odometry"
     assert t.mapping.mapper == "block"
     assert t.mission.recover_enabled is False
-    assert t.mission.loop_closure_enabled is False
+    # the thesis' "terminated upon reaching back to the initial point of contact" (it
+    # stopped by hand after one loop): the same loop-closure test as snamd
+    assert t.mission.loop_closure_enabled is True
+    assert t.mapping.rate_hz == 30.0                            # the thesis' mapping node
     assert t.control.advance == "frontier"
     assert t.control.turning_mode == "hold"
     # the lab's interaction controller (eq 3.9), no force feed-forward
@@ -146,7 +149,7 @@ def test_both_profiles_load_and_differ_exactly_where_documented():
     differ = {k for k in fs if fs[k] != ft[k]}
     assert differ >= {
         "profile", "filters.wrench_filter", "wrench.source", "mapping.mapper",
-        "mission.recover_enabled", "mission.loop_closure_enabled", "control.advance",
+        "mission.recover_enabled", "control.advance",
         "control.turning_mode", "thresholds.f_map_n", "control.contact_adm_m",
         "control.contact_adm_d", "control.contact_adm_k", "control.force_feedforward",
     }
@@ -154,6 +157,17 @@ def test_both_profiles_load_and_differ_exactly_where_documented():
     overlay = set(_flat(PROFILES["thesis"]))
     assert differ - {"profile"} <= overlay
     assert all(ft[k] == v for k, v in _flat(PROFILES["thesis"]).items())
+
+
+def test_thesis_overlay_is_the_bundled_profile_file():
+    """The thesis profile is snamd/profiles/thesis.yaml, shipped as package data."""
+    import yaml
+
+    from snamd import config
+
+    path = config.PROFILE_DIR / "thesis.yaml"
+    assert yaml.safe_load(path.read_text()) == PROFILES["thesis"]
+    assert PROFILES["snamd"] == {}
 
 
 def test_profile_argument_wins_over_the_data():

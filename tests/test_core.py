@@ -549,24 +549,36 @@ def test_thesis_concave_corner_first_switch_and_corner_block():
     assert 0.5 < t_switch - script.t_left_wall < 0.9
     _, od, o = next(r for r in rows if r[0] == t_switch)
     assert o.move_dir_body == (-1.0, 0.0)
-    # Algorithm 4: a corner block of 30,000 points on the bisector of +X and +Y
-    assert len(o.new_map_points) == 30000
+    # Algorithm 4: the corner block (30,000 points) once the new heading on the wall is
+    # steady, its vertex on the corner of the two walls and its bars behind them
+    corner = [(t, o) for t, _, o in rows if len(o.new_map_points) >= 30000]
+    assert len(corner) == 1
+    t_c, oc = corner[0]
+    assert t_switch < t_c < t_switch + 1.0
     rot = rot_body_to_world(script.yaw)
-    c_b = rot.T @ (o.new_map_points[:, :2].mean(axis=0) - od.pos_enu_m[:2])
-    assert c_b[0] == pytest.approx(c_b[1], abs=0.01) and c_b[0] > 0.15
+    rel = (oc.new_map_points[:, :2] - np.asarray(od.pos_enu_m[:2])) @ rot   # body frame
+    # the walls: the front one 0.21 m ahead (its block line), the left one 0.21 m left
+    # (C_n +Y, the bounding-box edge): every point behind one of them, none in the room
+    assert np.all((rel[:, 0] >= 0.21 - 0.01) | (rel[:, 1] >= 0.21 - 0.01))
+    # the vertex on the corner (0.21, 0.21): nothing further than a block's thickness
+    # behind it; the left wall's bar runs 1.5 block lengths along it, ahead (-X)
+    assert rel[:, 0].max() <= 0.29 + 0.01 and rel[:, 1].max() <= 0.29 + 0.01
+    left_bar = rel[rel[:, 1] >= 0.21 - 0.01]
+    assert left_bar[:, 0].min() == pytest.approx(0.21 - 0.375, abs=0.015)
     # before the corner: 10,000-point obstacle blocks on the front wall
     before = [o for t, _, o in rows if t < t_switch and len(o.new_map_points)]
-    assert before and all(len(o.new_map_points) == 10000 for o in before)
+    assert all(len(o.new_map_points) == 10000 for o in before)
 
 
 def test_thesis_concave_corner_switches_once():
     """After +X -> +Y (lambda -X) the front wall, now behind, stays in the 50-sample moving
     average for ~0.25 s. Algorithm 3's CollisionNormal would read it as a new C_n and flip
     back and forth every tick (15 flips and 450,000 corner-block points in 0.28 s); the
-    force from behind is ignored, so the corner is one switch and one corner block."""
+    force from behind is ignored, so the corner is one switch and one corner block (the
+    BlockMapper also waits for the world C_n to be steady before it lays one)."""
     script, rows = _thesis_corner(leave_front=True)
     switches = [e for _, _, o in rows for e in o.events if "concave corner" in e]
-    corner_blocks = [o for _, _, o in rows if len(o.new_map_points) == 30000]
+    corner_blocks = [o for _, _, o in rows if len(o.new_map_points) >= 30000]
     assert switches == ["contact normal +X -> +Y (concave corner)"], switches
     assert len(corner_blocks) == 1, len(corner_blocks)
     t_switch = first_time(rows, lambda o: o.contact_normal_body == (0.0, 1.0))

@@ -224,23 +224,23 @@ def test_exploration_force_above_f0_on_either_axis_starts_traversal(profile, for
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
-def test_thesis_turning_holds_position_and_ramps_the_yaw(sign):
+def test_thesis_turning_in_free_space_turns_on_the_spot_and_ramps_the_yaw(sign):
+    """A spike in Exploration (no face yet): the point to yaw about is the centre itself."""
     yaw0 = 1.0
     d = Drive("thesis", pos=(0.5, -0.3), yaw=yaw0)
     for _ in range(3):
         d.step()
-    sp_before = d.out.setpoint_xy_m.copy()
-    out = d.step(yaw_rate=0.45 * sign)                          # the spike at an edge
+    out = d.step(yaw_rate=0.45 * sign)                          # the spike
     assert out.state == State.TACTILE_TURNING
     assert "yaw rate above psi_dot_0" in out.events[-1]
-    np.testing.assert_array_equal(out.setpoint_xy_m, sp_before)    # x_sp(k) = x_sp(k-1)
+    np.testing.assert_allclose(out.setpoint_xy_m, d.pos, atol=1e-12)    # held where it is
     step = d.th.turn_rate_rad_s * DT
     for n in range(1, 101):
         # the yaw rate the turn itself produces (psi_dot_c = 0.26 < psi_dot_0): the
         # pseudo-code's per-tick test would reverse the turn here; it keeps its direction
         out = d.step(yaw_rate=d.th.turn_rate_rad_s * sign, yaw=d.out.yaw_sp_rad)
         assert out.state == State.TACTILE_TURNING
-        np.testing.assert_array_equal(out.setpoint_xy_m, sp_before)
+        np.testing.assert_allclose(out.setpoint_xy_m, (0.5, -0.3), atol=1e-12)
         assert angle_diff(out.yaw_sp_rad, yaw0) == pytest.approx(sign * n * step, abs=1e-9)
         assert not out.vel_ff_xy_m_s.any() and out.yaw_rate_ff_rad_s == 0.0
     # f_0 < |f| < f_psi0: not yet
@@ -258,18 +258,31 @@ def test_thesis_turning_holds_position_and_ramps_the_yaw(sign):
     assert angle_diff(out.yaw_sp_rad, yaw_last) == pytest.approx(0.0, abs=1e-3)
 
 
-def test_thesis_turning_from_traversal_holds_the_traversal_setpoint():
-    d = Drive("thesis", yaw=0.2)
-    d.to_traversal()
+def test_thesis_turning_from_traversal_yaws_about_the_face_point():
+    """At an edge the vehicle yaws about the point of the face in front of its centre
+    (the bounding-box edge, 0.21 m along C_n): its setpoint orbits that point at the
+    bounding-box distance, never further out; the old world-fixed hold of the last
+    Traversal setpoint (d_step past the edge) swung it 0.3-0.5 m out from the box."""
+    yaw0 = 0.2
+    d = Drive("thesis", yaw=yaw0)
+    d.to_traversal()                                    # C_n = +X: the face in front
     for _ in range(5):
         d.step(f=(-1.6, 0.0))
-    sp = d.out.setpoint_xy_m.copy()
+    trav_sp = d.out.setpoint_xy_m.copy()
+    p = d.pos + d.cfg.vehicle.bbox_half_m * (d.rot @ AXES["+X"])      # the face point
     out = d.step(f=(-0.2, 0.0), yaw_rate=-0.45)       # pivoting about an edge, clockwise
     assert out.state == State.TACTILE_TURNING and d.fsm.turn_sign == -1.0
-    for _ in range(20):
+    assert np.linalg.norm(trav_sp - p) > 0.25           # where the old hold flew it
+    for _ in range(int(round(math.radians(90.0) / (d.th.turn_rate_rad_s * DT)))):
         out = d.step(yaw_rate=-0.3)
-        np.testing.assert_array_equal(out.setpoint_xy_m, sp)
-    assert angle_diff(out.yaw_sp_rad, 0.2) < -0.1
+        d.track()
+        r = out.setpoint_xy_m - p
+        assert np.linalg.norm(r) == pytest.approx(d.cfg.vehicle.bbox_half_m, abs=1e-9)
+        # the centre stays behind the face point as seen from the vehicle's heading
+        heading = rot_body_to_world(out.yaw_sp_rad) @ AXES["+X"]
+        assert float(-r @ heading) == pytest.approx(d.cfg.vehicle.bbox_half_m, abs=1e-9)
+    turned = angle_diff(out.yaw_sp_rad, yaw0)
+    assert turned == pytest.approx(-math.radians(90.0), abs=math.radians(0.5))
 
 
 @pytest.mark.parametrize("from_traversal", [False, True])
@@ -837,9 +850,17 @@ def test_snamd_loop_closure():
     assert d.fsm.travel_m == pytest.approx(arc, rel=0.01)
 
 
-def test_thesis_has_no_loop_closure():
-    _, _, rows = circle_loop("thesis", t_max=10.0)
-    assert all(r[2].state == State.TACTILE_TRAVERSAL for r in rows)
+def test_thesis_stops_by_the_same_loop_closure_rule():
+    """The thesis stopped its box flight by hand "upon reaching back to the initial point
+    of contact": the profile's stop rule is snamd's loop-closure test."""
+    d, p0, rows = circle_loop("thesis", t_max=12.0)
+    tol, min_travel = d.cfg.mission.loop_tolerance_m, d.cfg.mission.loop_min_travel_m
+    done = [i for i, r in enumerate(rows) if r[2].state == State.DONE]
+    assert done
+    dist, arc, out = rows[done[0]]
+    assert out.end_reason == EndReason.LOOP_CLOSED
+    assert dist < tol and arc >= min_travel
+    assert all(r[0] >= tol or r[1] < min_travel for r in rows[:done[0]])
 
 
 @pytest.mark.parametrize("profile", ["thesis", "snamd"])

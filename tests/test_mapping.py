@@ -3,8 +3,9 @@
 ContactMapper: a straight wall at a known distance in front presses both front guards; the
 arms bend until the guard rims lie on the wall (snamd/vehicle.py geometry), the springs'
 bends follow from the force, and the map points must be the rims' touching points.
-BlockMapper: the thesis' Algorithm 4 (0.25 x 0.08 x 0.5 m blocks 0.21 m along C_n, a corner
-block 0.417 m along the bisector of the old and new C_n).
+BlockMapper: the thesis' Algorithm 4 as its figures show it (0.25 x 0.08 x 0.5 m blocks
+behind the wall, their wall-side face 0.21 m along C_n; the right-angled corner block with
+its vertex on the corner and its bars along both faces), fed at 50 Hz, mapping at 30 Hz.
 """
 
 from __future__ import annotations
@@ -277,96 +278,132 @@ def _small_cfg(**kw) -> MappingConfig:
     return MappingConfig(mapper="block", **kw)
 
 
+def _feed(m, pos, yaw, cn, lam, n=1, f=1.6):
+    """``n`` 50 Hz calls at one pose, pressed with ``f`` along C_n; all the points."""
+    cn_b, lam_b = AXES[cn], AXES[lam]
+    out = [m.update(pos_enu_m=np.asarray(pos, float), yaw_rad=yaw, f_body_n=-f * cn_b,
+                    guard_f_body_n=None, bend_rad=None, contact_normal_body=cn_b,
+                    corner=False, prev_contact_normal_body=None, move_dir_body=lam_b)
+           for _ in range(n)]
+    return np.vstack(out)
+
+
+def _slide(m, start, end, yaw, cn, lam, speed=0.12):
+    """Slide from ``start`` to ``end`` (world x, y; z = 0.7) at ``speed``, 50 Hz calls."""
+    a, b = np.asarray(start, float), np.asarray(end, float)
+    n = max(1, int(round(np.linalg.norm(b - a) / speed / 0.02)))
+    pts = [_feed(m, (*(a + (b - a) * k / n), 0.7), yaw, cn, lam) for k in range(n + 1)]
+    return np.vstack(pts)
+
+
 @pytest.mark.parametrize("yaw", [0.0, 0.7, 2.5])
 @pytest.mark.parametrize("cn", ["+X", "-X", "+Y", "-Y"])
-def test_obstacle_block_is_a_box_0_21_m_along_cn(yaw, cn):
+def test_obstacle_block_lies_behind_the_wall_from_the_bounding_box_edge(yaw, cn):
+    """A block centred on the 0.21 m bounding-box edge would straddle the wall and make a
+    box 8 cm too long; its wall-side face is on the edge (the wall) instead."""
     cfg = _small_cfg()
     m = BlockMapper(GEOM, cfg, seed=1)
     pos = np.array([2.0, -1.0, 0.7])
-    f_body = -2.0 * AXES[cn]
-    pts = _update(m, pos, yaw, f_body, cn=AXES[cn])
+    lam = {"+X": "+Y", "-X": "-Y", "+Y": "-X", "-Y": "+X"}[cn]
+    # the heading must be steady for half a second (15 updates of the 30 Hz node)
+    assert len(_feed(m, pos, yaw, cn, lam, n=24)) == 0
+    held = _feed(m, pos, yaw, cn, lam, n=2)
+    assert len(held) == 0                    # placed, held until the face goes on or ends
+    pts = m.flush()
     assert pts.shape == (cfg.block_points, 3) == (10000, 3)
     rot = rot_body_to_world(yaw)
     n_w = rot @ AXES[cn]                                   # towards the obstacle, world
     t_w = np.array([-n_w[1], n_w[0]])                      # along the wall, world
     rel = pts[:, :2] - pos[:2]
     along, across, z = rel @ t_w, rel @ n_w, pts[:, 2] - pos[2]
-    # extents: 0.25 along the wall, 0.08 thick, 0.5 high, centred 0.21 m along C_n
-    for v, lo, hi in ((along, -0.125, 0.125), (across, 0.21 - 0.04, 0.21 + 0.04),
-                      (z, -0.25, 0.25)):
+    for v, lo, hi in ((along, -0.125, 0.125), (across, 0.21, 0.29), (z, -0.25, 0.25)):
         assert v.min() >= lo - 1e-9 and v.max() <= hi + 1e-9
         assert v.min() < lo + 0.002 and v.max() > hi - 0.002      # filled to the faces
-    assert across.mean() == pytest.approx(0.21, abs=0.002)
-    assert abs(along.mean()) < 0.004 and abs(z.mean()) < 0.008
+    assert m.flush().shape == (0, 3)
 
 
-def test_no_new_block_until_the_vehicle_moved_a_block_length():
-    m = BlockMapper(GEOM, _small_cfg(block_points=100, corner_block_points=300))
-    cn = AXES["+X"]
-    t_w = np.array([0.0, 1.0, 0.0])
-    p0 = np.array([0.0, 0.0, 1.0])
-    assert len(_update(m, p0, 0.0, [-2, 0], cn=cn)) == 100
-    assert len(_update(m, p0, 0.0, [-2, 0], cn=cn)) == 0
-    assert len(_update(m, p0 + 0.24 * t_w, 0.0, [-2, 0], cn=cn)) == 0
-    blk = _update(m, p0 + 0.251 * t_w, 0.0, [-2, 0], cn=cn)
-    assert len(blk) == 100
-    assert np.mean(blk[:, 1]) == pytest.approx(0.251, abs=0.03)   # follows the vehicle
-    # measured from the last block, not the first
-    assert len(_update(m, p0 + 0.45 * t_w, 0.0, [-2, 0], cn=cn)) == 0
-    assert len(_update(m, p0 + 0.502 * t_w, 0.0, [-2, 0], cn=cn)) == 100
-    # no contact normal: nothing
-    assert len(_update(m, p0 + 2.0 * t_w, 0.0, [-2, 0], cn=None)) == 0
+def test_blocks_follow_the_wall_one_per_block_length_at_30_hz():
+    m = BlockMapper(GEOM, _small_cfg(block_points=400, corner_block_points=1200))
+    # fast along a wall at x = 1.0 (the CG 0.21 m off it), so the 30 Hz steps show
+    pts = _slide(m, (0.79, 0.0), (0.79, 2.0), 0.0, "+X", "+Y", speed=0.6)
+    pts = np.vstack([pts, m.flush()])
+    assert np.all(pts[:, 0] >= 1.0 - 1e-9) and np.all(pts[:, 0] <= 1.08 + 1e-9)
+    n_blocks = len(pts) // 400
+    assert len(pts) == 400 * n_blocks and 7 <= n_blocks <= 8
+    centres = np.sort([pts[k * 400:(k + 1) * 400, 1].mean() for k in range(n_blocks)])
+    gaps = np.diff(centres)
+    # a block per block length (0.25 m), placed on the 30 Hz node's updates: 0.6 m/s is
+    # 2 cm per update (1.2 cm per 50 Hz call), so some gaps exceed 0.25 + 1.2 cm
+    assert np.all(gaps > 0.25 - 0.01) and np.all(gaps < 0.25 + 0.02 + 0.01)
+    assert gaps.max() > 0.262
 
 
-@pytest.mark.parametrize("yaw", [0.0, 0.7])
-@pytest.mark.parametrize(("old", "new"), [("+X", "+Y"), ("+Y", "-X"), ("-Y", "+X")])
-def test_corner_block_is_an_l_along_both_walls(yaw, old, new):
-    """C_n switches old -> new (a concave corner): an L whose corner sits 0.417 m along
-    the bisector and whose bars lie along the two walls, running away from the corner."""
+def _box_corner(m):
+    """The thesis' box corner (x >= 1.0, y <= 0.5 is the box): along its west face going
+    +y, a clockwise Tactile Turn about the face point, then along its north face going +x."""
+    pts = [_slide(m, (0.79, -0.3), (0.79, 0.40), 0.0, "+X", "+Y")]
+    turning = []
+    p = np.array([1.0, 0.40])
+    for k in range(1, 301):                                 # 90 deg at 0.26 rad/s
+        yaw = -math.pi / 2 * k / 300
+        c = p + rot_body_to_world(yaw) @ np.array([-0.21, 0.0])
+        turning.append(_feed(m, (*c, 0.7), yaw, "+X", "+Y", f=1.0))
+    end = p + np.array([0.0, 0.21])                         # then pressed on the north face
+    pts.append(np.vstack(turning))
+    pts.append(_slide(m, (end[0] + 0.0, 0.71), (1.7, 0.71), -math.pi / 2, "+X", "+Y"))
+    pts.append(m.flush())
+    return pts
+
+
+def test_corner_block_sits_on_the_box_corner_along_both_faces():
+    """The corner block's L has its vertex on the corner and its bars on the two faces,
+    behind them (inside the box); nothing is stamped while the vehicle yaws round it."""
     cfg = _small_cfg()
     m = BlockMapper(GEOM, cfg, seed=3)
-    pos = np.array([0.5, 0.25, 0.6])
-    pts = _update(m, pos, yaw, -2.0 * AXES[new], cn=AXES[new], corner=True, pcn=AXES[old])
-    assert pts.shape == (cfg.corner_block_points, 3) == (30000, 3)
-    rot = rot_body_to_world(yaw)
-    n_old, n_new = rot @ AXES[old], rot @ AXES[new]        # world
-    bis = (n_old + n_new) / np.linalg.norm(n_old + n_new)
-    vertex = pos[:2] + 0.417 * bis
-    rel = pts[:, :2] - vertex
-    a_old, a_new = rel @ n_old, rel @ n_new                # coordinates along the normals
-    bar_len = 1.5 * 0.25
-    on_old = np.abs(a_old) <= 0.04 + 1e-9                  # the bar lying on the old wall
-    on_new = np.abs(a_new) <= 0.04 + 1e-9
-    assert np.all(on_old | on_new)                         # every point is on one bar
-    # the bar on the old wall runs along it away from the new wall (the corner), and v.v.
-    assert np.all(a_new[on_old & ~on_new] <= 0.04 + 1e-9)
-    assert np.all(a_new[on_old] >= -bar_len - 1e-9)
-    assert np.all(a_old[on_new] >= -bar_len - 1e-9)
-    assert a_new[on_old].min() < -bar_len + 0.005          # full length
-    assert a_old[on_new].min() < -bar_len + 0.005
-    assert np.mean(a_new[on_old & ~on_new]) < -0.15
-    assert np.mean(a_old[on_new & ~on_old]) < -0.15
-    # two equal halves, symmetric about the bisector
-    assert abs(int(on_old.sum()) - int(on_new.sum())) < 0.02 * len(pts)
-    cross = rel @ np.array([-bis[1], bis[0]])
-    assert abs(cross.mean()) < 0.005
-    # the L's centroid lies on the bisector, inside the vertex
-    centroid = pts[:, :2].mean(axis=0) - pos[:2]
-    assert centroid @ bis == pytest.approx(0.417 - bar_len / (2 * math.sqrt(2)), abs=0.005)
-    assert np.all(np.abs(pts[:, 2] - pos[2]) <= 0.25 + 1e-9)
-    # after a corner, the next obstacle block waits for a block length of travel
-    assert len(_update(m, pos, yaw, -2.0 * AXES[new], cn=AXES[new], pcn=AXES[new])) == 0
+    west, turning, north, last = _box_corner(m)
+    assert len(turning) == 0                   # the body's C_n sweeps the world: no blocks
+    pts = np.vstack([west, turning, north, last])
+    # nothing outside the box: the map's outline is the box's
+    assert pts[:, 0].min() >= 1.0 - 1e-9 and pts[:, 1].max() <= 0.5 + 1e-9
+    corner = pts[(pts[:, 0] < 1.0 + 0.375 + 1e-9) & (pts[:, 1] > 0.5 - 0.375 - 1e-9)]
+    # the L: each point on the west bar (x within 8 cm of the face) or the north bar
+    on_west = corner[:, 0] <= 1.08 + 1e-9
+    on_north = corner[:, 1] >= 0.42 - 1e-9
+    assert np.all(on_west | on_north)
+    # axis-aligned bars of 1.5 block lengths from the vertex at (1.0, 0.5), filled
+    assert corner[on_west, 1].min() < 0.5 - 0.375 + 0.01
+    assert corner[on_north, 0].max() > 1.0 + 0.375 - 0.01
+    assert corner[:, 0].min() < 1.0 + 0.002 and corner[:, 1].max() > 0.5 - 0.002
+    assert len(corner) >= cfg.corner_block_points
 
 
-def test_opposite_normals_add_no_corner_block():
-    m = BlockMapper(GEOM, _small_cfg(block_points=10, corner_block_points=30))
-    pts = _update(m, [0, 0, 1], 0.0, [2.0, 0], cn=AXES["-X"], corner=True, pcn=AXES["+X"])
-    assert pts.shape == (0, 3)
+def test_concave_corner_block_closes_the_room_corner():
+    """Into a room corner (walls x = 1.0 and y = 1.0, the vehicle inside): C_n turns from
+    +X to +Y. The L lies behind both walls, its outer square filled."""
+    m = BlockMapper(GEOM, _small_cfg(), seed=4)
+    a = _slide(m, (0.79, 0.0), (0.79, 0.79), 0.0, "+X", "+Y")
+    b = _slide(m, (0.79, 0.79), (0.0, 0.79), 0.0, "+Y", "-X")
+    pts = np.vstack([a, b, m.flush()])
+    inside_room = (pts[:, 0] < 1.0 - 1e-9) & (pts[:, 1] < 1.0 - 1e-9)
+    assert not inside_room.any()
+    sq = pts[(pts[:, 0] >= 1.0) & (pts[:, 1] >= 1.0)]
+    assert len(sq) > 0 and sq[:, 0].max() <= 1.08 + 1e-9 and sq[:, 1].max() <= 1.08 + 1e-9
+
+
+def test_no_block_when_the_force_is_not_from_the_contact_normal():
+    """After a 180 deg Tactile Turn the wall is beside the vehicle while C_n still says in
+    front: Algorithm 4 would stamp blocks into free space."""
+    m = BlockMapper(GEOM, _small_cfg(block_points=50, corner_block_points=150))
+    cn_b = AXES["+X"]
+    for k in range(60):
+        out = m.update(pos_enu_m=np.array([0.0, 0.01 * k, 0.7]), yaw_rad=0.0,
+                       f_body_n=np.array([-0.1, -1.6]), guard_f_body_n=None, bend_rad=None,
+                       contact_normal_body=cn_b, move_dir_body=AXES["+Y"])
+        assert len(out) == 0
+    assert len(m.flush()) == 0
 
 
 def test_block_mapper_is_deterministic_for_a_seed():
-    a = BlockMapper(GEOM, _small_cfg(), seed=5)
-    b = BlockMapper(GEOM, _small_cfg(), seed=5)
-    pa = _update(a, [1, 2, 3], 0.3, [-2, 0], cn=AXES["+X"])
-    pb = _update(b, [1, 2, 3], 0.3, [-2, 0], cn=AXES["+X"])
+    pa = np.vstack(_box_corner(BlockMapper(GEOM, _small_cfg(), seed=5)))
+    pb = np.vstack(_box_corner(BlockMapper(GEOM, _small_cfg(), seed=5)))
     assert pa.tobytes() == pb.tobytes()

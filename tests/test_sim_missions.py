@@ -7,6 +7,9 @@ pool of two worker processes (spawned when the first test of this module starts;
 flights the selected tests need are submitted), so the file stays well under a minute on
 two cores. Outputs go to pytest's tmp_path_factory.
 
+The thesis profile's box (issue 15: a faithful thesis baseline) is flown over the first
+three seeds and held to the reproduction targets against the thesis' own flight.
+
 Targets the current code misses keep the issue's number and are marked
 ``xfail(strict=True)`` with the measured value in the reason: when the code improves, the
 XPASS fails the run and the marker must be removed.
@@ -52,6 +55,13 @@ SLOT_GUARD_FRONT_COVERAGE_MIN = 0.80      # block2.edge3 coverage >= 80 %
 SLOT_GUARD_GAP_TO_TRAVERSAL_MAX_S = 15.0  # gap reached -> traversing block2's face <= 15 s
 SLOT_GUARD_GAP_APPROACH_M = 0.1           # "reached the gap": y > top of block1 - 0.1
 SLOT_GUARD_ON_FACE_MARGIN_M = 0.1         # "on block2's face": y > bottom of block2 + 0.1
+# the thesis profile's box against the thesis' own flight (issue 15)
+THESIS_BOX_DIMS_M = (1.231, 1.019)        # ch. 4.5, the map of the real flight
+THESIS_DIMENSION_REL_ERROR_MAX = 0.02     # each side within 2 % of the thesis' map
+THESIS_AREA_ACCURACY_MIN = 0.94           # the thesis: 96.72 %
+THESIS_LOOP_TIME_S = (70.0, 110.0)        # the thesis: 82 s
+THESIS_OUTSIDE_BOX_MAX_M = 0.02           # no block stamped out from the box
+THESIS_SEEDS = (0, 1, 2)
 # free flight
 EMPTY_FLIGHT_S = 60.0                     # empty, 60 s: no contact, end_reason max_time
 # robustness
@@ -106,14 +116,15 @@ class Mission:
     events: list[tuple[float, str]]
 
 
-def _fly(world_ref: str, out_dir: str, max_time_s: float | None, write_png: bool) -> Mission:
+def _fly(world_ref: str, out_dir: str, max_time_s: float | None, write_png: bool,
+         profile: str = PROFILE, seed: int = SEED) -> Mission:
     """One mission in a worker process; ``world_ref`` is a bundled name or a YAML path."""
     from snamd.config import load_config
     from snamd.sim_runner import run_sim
 
     world = load_world(world_ref)
-    res = run_sim(world, load_config(None, PROFILE), out_dir, seed=SEED,
-                  max_time_s=max_time_s, write_png=write_png)
+    res = run_sim(world, load_config(None, profile), out_dir, seed=seed,
+                  max_time_s=max_time_s, write_png=write_png, record=profile == PROFILE)
     return Mission(world, Path(res.out_dir), res.metrics, res.end_reason, res.map_points,
                    res.events)
 
@@ -123,6 +134,9 @@ def _jobs(root: Path) -> dict[str, tuple]:
     for name in FULL_MISSIONS:
         jobs[name] = (name, str(root / name), EMPTY_FLIGHT_S if name == "empty" else None,
                       name == "box")
+    for seed in THESIS_SEEDS:
+        jobs[f"thesis_box:{seed}"] = ("box", str(root / f"thesis_box_{seed}"), 150.0, False,
+                                      "thesis", seed)
     for name in SMOKE_WORLDS:
         ref = name
         if name in GENERATED_WORLDS:
@@ -134,6 +148,7 @@ def _jobs(root: Path) -> dict[str, tuple]:
 
 
 FIXTURE_FLIGHT = {name: name for name in FULL_MISSIONS}
+FIXTURE_FLIGHTS = {"thesis_box": [f"thesis_box:{s}" for s in THESIS_SEEDS]}
 
 
 def _needed_flights(session: pytest.Session, keys: set[str]) -> list[str]:
@@ -144,6 +159,7 @@ def _needed_flights(session: pytest.Session, keys: set[str]) -> list[str]:
         if mod is None or mod.__name__ != __name__:
             continue
         need |= {FIXTURE_FLIGHT[f] for f in item.fixturenames if f in FIXTURE_FLIGHT}
+        need |= {k for f in item.fixturenames for k in FIXTURE_FLIGHTS.get(f, ())}
         cs = getattr(item, "callspec", None)
         if cs is not None and "smoke_world" in cs.params:
             need.add(f"smoke:{cs.params['smoke_world']}")
@@ -199,6 +215,11 @@ def slot_guard(flights) -> Mission:
 @pytest.fixture(scope="module")
 def empty(flights) -> Mission:
     return _get(flights, "empty")
+
+
+@pytest.fixture(scope="module")
+def thesis_box(flights) -> list[Mission]:
+    return [_get(flights, k) for k in FIXTURE_FLIGHTS["thesis_box"]]
 
 
 # --------------------------------------------------------------------- helpers
@@ -534,3 +555,46 @@ def test_world_runs_to_an_explicit_end(flights, smoke_world):
     assert m.metrics["end_reason"] == m.end_reason.value
     assert m.metrics["flight_time_s"] <= SMOKE_MAX_TIME_S + 2 * TICK_S
     json.loads((m.out_dir / "metrics.json").read_text())
+
+
+# --------------------------------------------------------------------- thesis baseline
+# (issue 15) The thesis profile flies the box the way the thesis did, and its map must
+# match the thesis' own map of the real flight.
+
+
+def test_thesis_box_one_loop_ends_by_the_loop_closure_rule(thesis_box):
+    for m in thesis_box:
+        assert m.end_reason == EndReason.LOOP_CLOSED, m.metrics["seed"]
+        lo, hi = THESIS_LOOP_TIME_S
+        assert lo <= m.metrics["flight_time_s"] <= hi, m.metrics["flight_time_s"]
+
+
+def test_thesis_box_dimensions_match_the_thesis_map(thesis_box):
+    for m in thesis_box:
+        b = _box(m)
+        for got, thesis in zip(b["map_dims_m"], THESIS_BOX_DIMS_M, strict=True):
+            assert abs(got / thesis - 1.0) <= THESIS_DIMENSION_REL_ERROR_MAX, b["map_dims_m"]
+        assert b["area_accuracy"] >= THESIS_AREA_ACCURACY_MIN, b["area_accuracy"]
+
+
+def test_thesis_box_blocks_lie_on_the_box_and_corner_blocks_on_its_corners(thesis_box):
+    """Blocks behind the faces, corner blocks with their vertex on the corners: no point
+    stamped out from the box (the diagonal corner blocks made it 1.99 x 1.76 m)."""
+    for m in thesis_box:
+        ob = _obstacle(m.world, "box")
+        xs = [v[0] for v in ob.vertices_m]
+        ys = [v[1] for v in ob.vertices_m]
+        x0, x1, y0, y1 = min(xs), max(xs), min(ys), max(ys)
+        p = m.map_points[:, :2]
+        dx = np.maximum(np.maximum(x0 - p[:, 0], p[:, 0] - x1), 0.0)
+        dy = np.maximum(np.maximum(y0 - p[:, 1], p[:, 1] - y1), 0.0)
+        assert np.hypot(dx, dy).max() <= THESIS_OUTSIDE_BOX_MAX_M
+        # the three corners turned before the loop closed (the fourth turn is under way
+        # when it does) carry an L: points within 3 cm of the corner on both faces
+        for cx, cy in ((x0, y1), (x1, y1), (x1, y0)):
+            near = p[np.hypot(p[:, 0] - cx, p[:, 1] - cy) < 0.03]
+            assert len(near) > 100, (cx, cy)
+            bar = p[np.hypot(p[:, 0] - cx, p[:, 1] - cy) < 0.375]
+            on_x = np.abs(bar[:, 0] - cx) <= 0.08 + 0.005
+            on_y = np.abs(bar[:, 1] - cy) <= 0.08 + 0.005
+            assert on_x.mean() > 0.3 and on_y.mean() > 0.3
