@@ -16,8 +16,13 @@ and their jumps capped (snamd/safety.py); |roll| or |pitch| above daemon.max_til
 Land; no valid odometry for daemon.odom_timeout_s (stale, or only NaN) -> Hold; the control
 loop stalled for daemon.loop_stall_s -> Hold, from a separate thread (snamd.mavlink_io.
 StallGuard: MAVSDK would otherwise keep re-sending the last setpoint to PX4); the pilot
-switching out of OFFBOARD -> snamd stops commanding at once and keeps the map; SIGTERM ->
-Hold, flush the map, exit 0.
+switching out of OFFBOARD -> snamd stops commanding at once and keeps the map.
+
+Stopping: SIGTERM and SIGINT alike, in every phase within 2 s (``request_stop``): the waits
+are polled each tick or raced against the stop (``_unless_stopped``); in flight Hold, the
+core's stop, the map flushed, every mission file written; in sim mode's take-off and hover,
+Hold; while connecting or waiting, nothing commanded. Exit 0 in every case (1: sim mode and
+PX4 refused the start; 2: a bad config).
 
 Timing: ticks are scheduled on the monotonic clock at ``t0 + k * period`` (no drift); each
 tick's lateness is measured and reported (loop jitter). Nothing on the loop blocks: telemetry is
@@ -47,8 +52,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Awaitable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -59,7 +65,7 @@ from .daemon_config import DaemonFileConfig
 from .frames import wrap_2pi, yaw_from_quat
 from .map_writer import MapWriteError, PlyMapWriter
 from .mavlink_io import Landed, LinkError, MavlinkLink, Mode, SampleClock, StallGuard
-from .mission_log import TrajectoryLog, write_metrics, write_plot
+from .mission_log import TrajectoryLog, import_plotting, write_metrics, write_plot
 from .recorder import Mailbox
 from .safety import OdometryWatch, SetpointGuard, tilt_exceeded
 from .types import ArmAngles, EndReason, Setpoint, State
@@ -70,6 +76,17 @@ OFFBOARD_CONFIRM_S = 3.0
 GC_NO_FULL_PASSES = 1_000_000   # gen-2 threshold during a mission: no automatic full pass
 OFFBOARD_ATTEMPTS = 3   # MAVSDK, too, gives PX4's heartbeats 3 s to show OFFBOARD
 FAULT_INJECT_ENV = "SNAMD_FAULT_INJECT"   # "1": SIGUSR1 blocks the loop for 0.5 s (tests)
+
+T = TypeVar("T")
+
+# what a SIGTERM/SIGINT does in each phase (its one log line); the exit code is 0 in all
+STOP_ACTION = {
+    "taking off": "Hold, exit 0",
+    "calibrating the arms (hover)": "Hold, exit 0",
+    "entering offboard": "Hold, exit 0",
+    "flying the mission": "Hold, flush the map, write the mission files, exit 0",
+    "ending the mission": "the mission files are being written, then exit 0",
+}
 
 
 class MissionFiles:
@@ -244,6 +261,10 @@ class Daemon:
                                         clock=clock, mc_yaw_p=self.d.px4_mc_yaw_p)
         self.arm_source = arm_source
         self.stop_reason: str | None = None
+        self._stop_event: asyncio.Event | None = None   # set with stop_reason (made in run())
+        self.phase = "starting"          # what a stop interrupts, for its one log line
+        self._armed_by_us = False
+        self._warm: threading.Thread | None = None
         # safety timeouts are wall-clock seconds (as MAVSDK's and PX4's timers are), also
         # when a simulation runs faster than real time
         self.stall_guard = StallGuard(self.d.loop_stall_s, self._on_stall, clock=clock)
@@ -272,10 +293,42 @@ class Daemon:
                 loop.add_signal_handler(signal.SIGUSR1, self._inject_block)
 
     def request_stop(self, why: str = "stop requested") -> None:
+        """SIGTERM/SIGINT (on the loop's thread): every wait of every phase ends on it.
+
+        Polled waits (ticks, take-off, local position) see ``stop_reason`` within a tick;
+        the wait for the first heartbeat and the retry pause are raced against the event
+        (:meth:`_unless_stopped`)."""
         if self.stop_reason is None:
-            log.warning("%s: stopping (a mission in flight holds and flushes its map)", why)
+            log.warning("%s while %s: stopping (%s)", why, self.phase,
+                        STOP_ACTION.get(self.phase, "exit 0"))
             self.stop_reason = why
+            if self._stop_event is not None:
+                self._stop_event.set()
             self.notifier.stopping(why)
+
+    async def _unless_stopped(self, aw: Awaitable[T]) -> T | None:
+        """``aw``'s result, or None if a stop is requested first (``aw`` is then cancelled):
+        a wait on the autopilot (30 s for the first heartbeat) must not delay a stop.
+
+        Only for waits that cancel cleanly (a sleep, MavlinkLink.connect). Not for MAVSDK's
+        commands (arm, take-off, offboard start, telemetry rates): they run on an executor
+        thread that a cancel does not stop, the link's close would then free what the C
+        call is using, and they return within MAVSDK's command timeout anyway (with an
+        autopilot that answers, milliseconds); the stop is checked right after each."""
+        task = asyncio.ensure_future(aw)
+        if self._stop_event is None:
+            return await task
+        stopped = asyncio.ensure_future(self._stop_event.wait())
+        try:
+            await asyncio.wait({task, stopped}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stopped.cancel()
+            if not task.done():
+                task.cancel()
+                await asyncio.wait({task})   # its clean-up (the link's release) runs now
+        if task.cancelled():
+            return None
+        return task.result()
 
     def _inject_block(self) -> None:
         log.warning("fault injection: the control loop will block for 0.5 s")
@@ -410,6 +463,7 @@ class Daemon:
     # ------------------------------------------------------------------ main
     async def run(self) -> int:
         self._start_logging()
+        self._stop_event = asyncio.Event()
         self._install_signals()
         try:
             return await self._run()
@@ -428,10 +482,12 @@ class Daemon:
         d = self.d
         log.info("snamd daemon: mode %s, link %s, profile %s", d.mode, d.connection,
                  self.fc.snam.profile)
+        self._warm = _warm_up(self.fc.snam)
         self.notifier.status(f"connecting to {d.connection}")
+        self.phase = "connecting"
         while self.stop_reason is None:
             try:
-                await self.link.connect(d.connect_timeout_s)
+                await self._unless_stopped(self.link.connect(d.connect_timeout_s))
                 break
             except LinkError as e:
                 log.error("%s; retrying", e)
@@ -441,8 +497,11 @@ class Daemon:
         if self.stop_reason is not None:
             return 0
         await self.link.start_telemetry()
+        if self.stop_reason is not None:
+            return 0
         self.notifier.ready(f"link up ({d.connection})")
         self.notifier.status("waiting for a local position")
+        self.phase = "waiting for a local position"
         while True:
             try:
                 await self._wait(self.link.local_position_valid,
@@ -466,15 +525,16 @@ class Daemon:
                 log.error("%s", e)
                 return 1
             if not started:
+                if self.stop_reason and self._armed_by_us:
+                    await self._hold()       # sim mode, stopped in the take-off or the hover
                 break
+            self.phase = "flying the mission"
             await self._mission()
             self.missions_flown += 1
         return 0
 
     async def _sleep_unless_stopped(self, s: float) -> None:
-        t_end = self.clock() + s
-        while self.stop_reason is None and self.clock() < t_end:
-            await asyncio.sleep(min(0.05, max(0.0, t_end - self.clock())))
+        await self._unless_stopped(asyncio.sleep(s))
 
     async def _wait(self, cond, timeout_s: float, what: str) -> bool:
         """Wait (pinging the watchdog) until ``cond()``; False if stopped; LinkError on
@@ -538,9 +598,20 @@ class Daemon:
         await self._wait(lambda: link.tel.landed in (Landed.ON_GROUND, Landed.UNKNOWN) and
                          not link.tel.armed, 30.0, "the vehicle on the ground, disarmed")
         link.take_ground_z()
+        if self._warm is not None:
+            # the import's GIL share stays out of the flight (in drone mode it is long
+            # done when the pilot switches to OFFBOARD)
+            with contextlib.suppress(LinkError):
+                await self._wait(lambda: not self._warm.is_alive(), 30.0, "the warm-up")
+        if self.stop_reason:
+            return False
         log.info("sim mode: arming and taking off to %.2f m", d.takeoff_alt_m)
         self.notifier.status("taking off")
+        self.phase = "taking off"
         await link.arm()
+        self._armed_by_us = True      # from here on a stop leaves the vehicle in Hold
+        if self.stop_reason:
+            return False
         await link.takeoff(d.takeoff_alt_m)
 
         def up() -> bool:
@@ -552,6 +623,9 @@ class Daemon:
         # hover still: the arms' neutral angles (as the lock-step sim does)
         self.neutral_deg: tuple[float, ...] | None = None
         if self.arm_source is not None and d.hover_calibration_s > 0:
+            self.phase = "calibrating the arms (hover)"
+            log.info("hovering %.3g s: calibrating the arms' neutral angles",
+                     d.hover_calibration_s)
             samples = []
             self.t0 = self.clock()
             t_end = self.clock() + d.hover_calibration_s / self.scale
@@ -562,6 +636,8 @@ class Daemon:
                     samples.append(a.angle_rad)
                 if now >= t_end or self.stop_reason:
                     break
+            if self.stop_reason:
+                return False
             try:
                 self.neutral_deg = neutral_from_samples(samples,
                                                         min_samples=min(20, len(samples)))
@@ -576,6 +652,7 @@ class Daemon:
         # clock: simulated seconds in a simulation). A loaded machine can starve either
         # process for a moment, so a refusal is retried after a longer stream.
         self._pre_setpoint = sp
+        self.phase = "entering offboard"
         for attempt in range(1, OFFBOARD_ATTEMPTS + 1):
             t_end = self.clock() + max(0.5, 1.5 * attempt / self.scale)
             async for now in self._ticks():
@@ -589,7 +666,7 @@ class Daemon:
             self._mission_t0 = self.clock()
             try:
                 await link.start_offboard()
-                return True
+                return not self.stop_reason     # a stop: the caller holds
             except LinkError as e:
                 if attempt == OFFBOARD_ATTEMPTS:
                     raise
@@ -611,6 +688,7 @@ class Daemon:
         self.neutral_deg = None
         self._pre_setpoint = None
         self.notifier.status("waiting for the pilot to switch to OFFBOARD")
+        self.phase = "waiting for the pilot"
         log.info("drone mode: waiting for the pilot (armed, in the air, then OFFBOARD)")
         said: set[str] = set()
 
@@ -881,6 +959,7 @@ class Daemon:
             self.stats.cpu_share = (time.process_time() - cpu0) / wall if wall > 0 else None
             if end_reason is None:     # cancelled
                 end_reason, end_why, action = EndReason.STOPPED, "cancelled", "hold"
+            self.phase = "ending the mission"
             pinger = asyncio.get_running_loop().create_task(self._feed_watchdog(30.0))
             try:
                 await self._end_mission(folder, core, files, cfg, end_reason, end_why, action,
@@ -1014,6 +1093,23 @@ class Daemon:
             log.error("metrics.json: %s", e)
 
 
+def _warm_up(cfg) -> threading.Thread:
+    """The mission's first imports, done now on a daemon thread instead of on the loop.
+
+    The first ``Core()`` imports filterpy and with it scipy (3-7 s on this 2-core VM under
+    load, measured): made at the mission start it blocked the loop, so after PX4 entered
+    OFFBOARD neither a stop nor the systemd watchdog was served for that long. matplotlib
+    (map.png) took 1.3-3.7 s of a stopped mission's wind-up. A daemon thread: a stop before
+    it is done does not wait for it; sim mode waits for it before arming."""
+    def work() -> None:
+        with contextlib.suppress(Exception):    # a bad config fails later, where it is used
+            Core(cfg)
+        import_plotting()
+    th = threading.Thread(target=work, name="snamd-warm-up", daemon=True)
+    th.start()
+    return th
+
+
 class _MissionLogHandler(logging.FileHandler):
     """The mission's log.txt. A write error (disk full) is reported once on the other
     handlers and the file handler drops itself, instead of logging's default of a
@@ -1049,5 +1145,8 @@ class _Fanout(logging.Handler):
 
 def run_daemon(fc: DaemonFileConfig, mission_dir: str | Path | None = None) -> int:
     """Entry point of ``snamd run``."""
-    return asyncio.run(Daemon(fc, mission_dir=mission_dir).run())
-
+    code = asyncio.run(Daemon(fc, mission_dir=mission_dir).run())
+    # every file is closed: the interpreter's final collections would only walk every object
+    # (matplotlib's too) to free them as the process ends, ~1 s of a stop on a loaded VM
+    gc.freeze()
+    return code

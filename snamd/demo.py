@@ -10,6 +10,11 @@ daemon itself only writes what a real flight can know).
 
 The folder it prints holds map.ply, map.png, trajectory.csv, metrics.json, the
 recording and the daemon's log; ``sim/`` holds the autopilot's log and ground truth.
+
+SIGTERM and SIGINT (``docker stop``, Ctrl-C) stop it as they stop the daemon on the drone:
+the signal is passed to the daemon (Hold, its files), then the autopilot is stopped and the
+metrics and map.png are made as after any end; exit 0. The children run in process groups of
+their own, so a terminal's Ctrl-C reaches this process only and the order holds.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import numpy as np
 import yaml
 
 from .config import read_config_mapping
+from .mission_log import preload_plot
 from .stop_signals import StopSignals
 
 DEMO_ODOM_TIMEOUT_S = 0.5
@@ -146,6 +152,7 @@ class DemoRun:
         self.dm: subprocess.Popen | None = None
 
     def start(self) -> None:
+        preload_plot()      # map.png is drawn here at the end: matplotlib ready by then
         self._ap_log = (self.simdir / "autopilot.log").open("wb")
         # each child in a process group of its own: a Ctrl-C at the terminal reaches only
         # this process, which stops the daemon first (Hold, files) and the autopilot after;

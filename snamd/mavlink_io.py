@@ -204,7 +204,13 @@ class MavlinkLink:
 
     # ---- connection
     async def connect(self, timeout_s: float = 30.0) -> None:
-        """Open the connection URL and wait for the first autopilot; LinkError on failure."""
+        """Open the connection URL and wait for the first autopilot; LinkError on failure.
+
+        Cancellable (the daemon cancels it on SIGTERM/SIGINT rather than wait out
+        ``timeout_s``): MAVSDK-Python 4's ``first_autopilot`` waits on a future, not a
+        thread, and a cancelled connect releases the instance and its port at once. Only
+        the opening of the URL (a C call on an executor thread, milliseconds) is let finish
+        first: destroying the instance under it would free what it is using."""
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
         from mavsdk.asyncio.plugins.action import ActionAsync
         from mavsdk.asyncio.plugins.offboard import OffboardAsync
@@ -212,12 +218,22 @@ class MavlinkLink:
 
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         self._mavsdk = Mavsdk(cfg)
+        opening = asyncio.ensure_future(self._mavsdk.add_any_connection(self.url))
         try:
-            await self._mavsdk.add_any_connection(self.url)
+            await asyncio.shield(opening)
+        except asyncio.CancelledError:
+            with contextlib.suppress(Exception):
+                await opening
+            self._release()
+            raise
         except Exception as e:  # MavsdkConnectionError and friends: one line up
             self._release()
             raise LinkError(f"cannot open MAVLink connection {self.url!r}: {e}") from None
-        system = await self._mavsdk.first_autopilot(timeout_s)
+        try:
+            system = await self._mavsdk.first_autopilot(timeout_s)
+        except asyncio.CancelledError:
+            self._release()
+            raise
         if system is None:
             self._release()  # its threads and the listening port go with it
             raise LinkError(f"no autopilot heard on {self.url} within {timeout_s:g} s")

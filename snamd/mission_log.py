@@ -8,9 +8,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -87,6 +89,29 @@ def write_metrics(path: Path, metrics: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
+def import_plotting() -> None:
+    """Import what :func:`write_plot` needs (nothing if the viz extra is missing)."""
+    with contextlib.suppress(Exception):   # write_plot says so when it is missing
+        import matplotlib.backends.backend_agg  # noqa: F401
+        import matplotlib.collections  # noqa: F401
+        import matplotlib.figure  # noqa: F401
+        import matplotlib.patches  # noqa: F401
+        import matplotlib.ticker  # noqa: F401
+
+        from . import plots  # noqa: F401
+
+
+def preload_plot() -> threading.Thread:
+    """:func:`import_plotting` on a daemon thread, now instead of at the mission's end.
+
+    matplotlib's import is most of a stopped mission's wind-up (1.3-7.7 s on a loaded 2-core
+    VM, against 0.3 s for the drawing); done while the mission flies, a stop writes map.png
+    without it. A daemon thread: a process ending before it is done does not wait for it."""
+    th = threading.Thread(target=import_plotting, name="snamd-preload-plot", daemon=True)
+    th.start()
+    return th
+
+
 def write_plot(path: Path, log: TrajectoryLog, map_points: np.ndarray, world=None,
                title: str = "") -> Path | None:
     """map.png; returns None (and says why) when matplotlib is not installed."""
@@ -94,10 +119,34 @@ def write_plot(path: Path, log: TrajectoryLog, map_points: np.ndarray, world=Non
         from .plots import plot_mission
     except ImportError:  # pragma: no cover - viz extra missing
         return None
+    t, xy = np.asarray(log.t, float), np.asarray(log.xy, float).reshape(-1, 2)
+    state = np.asarray(log.state, int)
+    keep = plot_rows(state)
     try:
-        return plot_mission(path, map_points_xyz=map_points, traj_t_s=np.asarray(log.t),
-                            traj_xy_m=np.asarray(log.xy).reshape(-1, 2),
-                            traj_state=np.asarray(log.state, int), world=world, title=title)
+        return plot_mission(path, map_points_xyz=map_points, traj_t_s=t[keep],
+                            traj_xy_m=xy[keep], traj_state=state[keep], world=world,
+                            title=title)
     except ImportError:  # pragma: no cover
         return None
+
+
+PLOT_MAX_ROWS = 6000
+
+
+def plot_rows(state: np.ndarray, max_rows: int = PLOT_MAX_ROWS) -> np.ndarray:
+    """The trajectory rows map.png draws: every k-th, the last, and both rows of every
+    state change (so each segment keeps its state's colour up to the exact change).
+
+    map.png is ~1000 px wide, a 50 Hz trajectory has 3000 rows a minute: drawing all of a
+    30-minute mission took 9.3 s on a loaded 2-core VM (a stop's whole wind-up, measured),
+    6000 rows well under 2 s. trajectory.csv keeps every row."""
+    n = len(state)
+    if n <= max_rows:
+        return np.arange(n)
+    keep = np.zeros(n, bool)
+    keep[::-(-n // max_rows)] = True
+    keep[-1] = True
+    change = np.flatnonzero(np.diff(state) != 0)
+    keep[change] = keep[change + 1] = True
+    return np.flatnonzero(keep)
 
