@@ -18,6 +18,7 @@
 # `docker stop` sends SIGTERM: the mission is stopped (Hold) and every file written.
 ARG BASE=python:3.11-slim
 FROM ${BASE}
+LABEL org.snamd.image=1
 
 # tini as PID 1: the kernel gives PID 1 no default signal actions, and the demo's children
 # (and MAVSDK's mavsdk_server) must be reaped; tini forwards SIGTERM/SIGINT to snamd only,

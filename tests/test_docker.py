@@ -1,0 +1,307 @@
+"""The container, built and flown for real (issue 14).
+
+Builds the repository's Dockerfile (on python:3.11-slim when the engine has it, else on the
+stand-in docker/make-base.sh makes from Debian bookworm), then flies its default command,
+stops it with ``docker stop`` mid-flight, and runs the daemon alone in the container against
+the sim autopilot on the host. Uses a running engine, or starts one with no bridge network
+(``--bridge=none --iptables=false``) and stops it afterwards; builds and runs with
+``--network host`` (these machines reach only loopback and the package registries). Skips
+(one line) where no engine can run: ``bash .ci/install-docker`` installs Debian's docker.io.
+A cold build takes a few minutes; with its cached layers the module takes about 4 minutes,
+almost all of it the three real-time flights (1x).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from snamd.map_writer import read_ply_points
+from snamd.recorder import read_recording
+
+pytestmark = pytest.mark.docker
+
+REPO = Path(__file__).resolve().parents[1]
+IMAGE = "snamd:pytest"
+UPSTREAM_BASE = "python:3.11-slim"
+LOCAL_BASE = "snamd-base:bookworm-py3.11"
+MAX_IMAGE_MB = 700
+# the box, measured in the container: loop closed at 65.6-67.6 s, 98.98-99.12 % area accuracy
+MIN_AREA_ACCURACY = 0.98
+LOOP_S = (55.0, 80.0)
+# a uid:gid in no passwd of the image (HOME must still work) unless we are not root
+USER = f"{os.getuid()}:{os.getgid()}" if os.getuid() else "12345:12345"
+NAME = f"snamd-pytest-{os.getpid()}"
+
+
+def _docker(*args: str, timeout: float = 120, check: bool = True
+            ) -> subprocess.CompletedProcess[str]:
+    r = subprocess.run(["docker", *args], capture_output=True, text=True, timeout=timeout)
+    if check and r.returncode != 0:
+        raise AssertionError(f"docker {' '.join(args)} -> {r.returncode}\n{r.stdout[-3000:]}"
+                             f"\n{r.stderr[-3000:]}")
+    return r
+
+
+def _engine_up() -> bool:
+    try:
+        return _docker("info", timeout=30, check=False).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+@pytest.fixture(scope="module")
+def engine(tmp_path_factory):
+    """A Docker engine: the running one, or one we start (and stop) ourselves."""
+    if shutil.which("docker") is None:
+        pytest.skip("docker: no docker binary (bash .ci/install-docker installs docker.io)")
+    if _engine_up():
+        yield None
+        return
+    dockerd = shutil.which("dockerd")
+    if dockerd is None or os.geteuid() != 0:
+        pytest.skip("docker: no engine runs and none can be started here (needs dockerd, root)")
+    log = tmp_path_factory.mktemp("dockerd") / "dockerd.log"
+    with log.open("wb") as f:
+        proc = subprocess.Popen([dockerd, "--bridge=none", "--iptables=false",
+                                 "--ip-masq=false"], stdout=f, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    t_end = time.monotonic() + 60
+    while not _engine_up():
+        if proc.poll() is not None or time.monotonic() > t_end:
+            with contextlib.suppress(ProcessLookupError):
+                proc.terminate()
+            proc.wait(timeout=30)
+            last = (log.read_text(errors="replace").strip().splitlines() or ["no output"])[-1]
+            pytest.skip(f"docker: dockerd did not start: {last[:160]}")
+        time.sleep(0.5)
+    yield proc
+    proc.terminate()
+    try:
+        proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+@pytest.fixture(scope="module")
+def image(engine):
+    """The image built from this checkout (cached layers: seconds; cold: minutes)."""
+    base = UPSTREAM_BASE
+    if _docker("image", "inspect", UPSTREAM_BASE, check=False).returncode != 0:
+        if os.geteuid() != 0 or shutil.which("debootstrap") is None:
+            pytest.skip(f"docker: no {UPSTREAM_BASE} and no root/debootstrap to make "
+                        f"{LOCAL_BASE} (bash .ci/install-docker)")
+        r = subprocess.run(["bash", str(REPO / "docker" / "make-base.sh"), LOCAL_BASE],
+                           capture_output=True, text=True, timeout=1800)
+        assert r.returncode == 0, f"make-base.sh failed:\n{r.stdout}\n{r.stderr}"
+        base = LOCAL_BASE
+    t0 = time.monotonic()
+    r = subprocess.run(["nice", "docker", "build", "--network", "host",
+                        "--build-arg", f"BASE={base}", "-t", IMAGE, "."],
+                       cwd=REPO, capture_output=True, text=True, timeout=3600)
+    assert r.returncode == 0, f"docker build failed:\n{r.stdout[-5000:]}\n{r.stderr[-3000:]}"
+    print(f"docker build on {base}: {time.monotonic() - t0:.0f} s")
+    yield IMAGE
+    # a rebuild leaves the previous image untagged: drop those, keep the cache
+    _docker("image", "prune", "-f", "--filter", "label=org.snamd.image=1", check=False)
+
+
+@pytest.fixture
+def containers():
+    """Names for this test's containers; removed afterwards whatever happened."""
+    names: list[str] = []
+
+    def make(what: str) -> str:
+        names.append(f"{NAME}-{what}")
+        return names[-1]
+
+    yield make
+    for n in names:
+        _docker("rm", "-f", n, check=False)
+
+
+def _out_dir(tmp_path: Path, name: str) -> Path:
+    d = tmp_path / name
+    d.mkdir()
+    if not os.getuid():
+        os.chown(d, *map(int, USER.split(":")))  # a bind mount keeps its host owner
+    return d
+
+
+def _check_clean_output(text: str) -> None:
+    for bad in ("Traceback", "[Error]", "Permission denied"):
+        assert bad not in text, f"{bad!r} in the container's output:\n{text[-3000:]}"
+
+
+def _check_mission_files(folder: Path, metrics: dict) -> np.ndarray:
+    """The mission files are complete and agree with each other; the map's points."""
+    pts = read_ply_points(folder / "map.ply")
+    n = metrics["map"]["points"] if "map" in metrics else metrics["map_points"]
+    assert len(pts) == n, f"map.ply has {len(pts)} points, metrics.json says {n}"
+    rec = read_recording(folder / "recording.mcap")
+    assert not rec.truncated, f"recording.mcap cut short: {rec.end_note}"
+    assert rec.steps, "recording.mcap holds no core steps"
+    np.testing.assert_allclose(rec.map_points(), pts, atol=1e-4)
+    from PIL import Image
+
+    with Image.open(folder / "map.png") as im:
+        assert im.format == "PNG" and min(im.size) >= 200
+    rows = (folder / "trajectory.csv").read_text().splitlines()
+    assert len(rows) > 10 and rows[0].startswith("t_s")
+    return pts
+
+
+def _lock() -> dict[str, str]:
+    pins = {}
+    for line in (REPO / "constraints.txt").read_text().splitlines():
+        if "==" in line and not line.startswith("#"):
+            name, ver = line.split("==")
+            pins[re.sub(r"[-_.]+", "-", name).lower()] = ver.strip()
+    return pins
+
+
+def test_image_is_slim_and_installed_from_the_lock(image):
+    size_mb = int(_docker("image", "inspect", "-f", "{{.Size}}", image).stdout) / 1e6
+    print(f"image {image}: {size_mb:.0f} MB")
+    assert size_mb <= MAX_IMAGE_MB
+    r = _docker("run", "--rm", "--network", "host", "--entrypoint", "sh", image, "-c",
+                "pip check && pip freeze --exclude-editable && python3 -c 'import "
+                "importlib.util as u; print(\"test-only:\", [m for m in (\"open3d\", "
+                "\"pytest\", \"hypothesis\") if u.find_spec(m)])'")
+    assert "test-only: []" in r.stdout
+    pins = _lock()
+    freeze = [ln for ln in r.stdout.splitlines() if "==" in ln]
+    assert len(freeze) > 20
+    for line in freeze:
+        name, ver = line.split("==")
+        key = re.sub(r"[-_.]+", "-", name).lower()
+        if key != "snamd":
+            assert pins.get(key) == ver, f"{line}: constraints.txt pins {pins.get(key)}"
+
+
+def test_default_command_flies_the_box(image, containers, tmp_path):
+    """The Dockerfile's first example, with a --user in no passwd of the image."""
+    out = _out_dir(tmp_path, "out")
+    t0 = time.monotonic()
+    r = _docker("run", "--rm", "--name", containers("demo"), "--user", USER,
+                "-v", f"{out}:/data", image, timeout=600, check=False)
+    wall = time.monotonic() - t0
+    text = r.stdout + r.stderr
+    assert r.returncode == 0, text[-3000:]
+    _check_clean_output(text)
+    m = json.loads((out / "box" / "metrics.json").read_text())
+    acc = m["map"]["boxes"][0]["area_accuracy"]
+    print(f"default command: {wall:.0f} s, {m['end_reason']} at {m['flight_time_s']:.1f} s, "
+          f"area accuracy {acc:.2%}")
+    assert m["end_reason"] == "loop_closed" and m["loop_closed"]
+    assert LOOP_S[0] <= m["flight_time_s"] <= LOOP_S[1]
+    assert acc >= MIN_AREA_ACCURACY
+    _check_mission_files(out / "box", m)
+    assert (out / "box" / "sim" / "truth.json").is_file()
+
+
+def test_docker_stop_mid_flight_writes_every_file(image, containers, tmp_path):
+    """SIGTERM from `docker stop` (through tini) stops the mission cleanly, well within
+    Docker's 10 s before its SIGKILL (exit 137)."""
+    out = _out_dir(tmp_path, "out")
+    name = containers("stop")
+    _docker("run", "-d", "--name", name, "--user", USER, "-v", f"{out}:/data", image)
+    t_end = time.monotonic() + 180
+    mission_t = 0.0
+    while mission_t < 15.0:  # past the first contact (~7 s): the map has points
+        logs = _docker("logs", name, check=False)
+        times = re.findall(r"progress t=\s*([\d.]+) s", logs.stdout + logs.stderr)
+        mission_t = float(times[-1]) if times else 0.0
+        running = _docker("inspect", "-f", "{{.State.Running}}", name).stdout.strip()
+        assert running == "true", f"the demo ended before the stop:\n{logs.stdout[-2000:]}"
+        assert time.monotonic() < t_end, f"no progress:\n{logs.stdout[-2000:]}"
+        time.sleep(0.5)
+    t0 = time.monotonic()
+    _docker("stop", name, timeout=60)
+    stop_s = time.monotonic() - t0
+    state = json.loads(_docker("inspect", "-f", "{{json .State}}", name).stdout)
+    logs = _docker("logs", name, check=False)
+    text = logs.stdout + logs.stderr
+    print(f"docker stop at mission t={mission_t:.1f} s: {stop_s:.1f} s, "
+          f"exit {state['ExitCode']}")
+    assert state["ExitCode"] == 0, f"exit {state['ExitCode']} after docker stop:\n{text[-3000:]}"
+    assert stop_s < 10.0
+    _check_clean_output(text)
+    m = json.loads((out / "box" / "metrics.json").read_text())
+    assert not m["loop_closed"] and m["end_reason"] and m["end_reason"] != "loop_closed"
+    pts = _check_mission_files(out / "box", m)
+    assert len(pts) > 0
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_daemon_in_container_against_host_autopilot(image, containers, tmp_path):
+    """README's `snamd run` example: the sim autopilot on the host, the daemon alone in the
+    container on the host's network, config and missions in the mounted folder."""
+    from sim_bridge.metrics import compute_mission_metrics
+    from sim_bridge.worlds import load_world
+
+    speed = 1.0  # as documented; at 2x this machine's load has ended the box stuck_gave_up
+    out = _out_dir(tmp_path, "out")
+    mav, arm = _free_udp_port(), _free_udp_port()
+    cfg = yaml.safe_load((REPO / "configs" / "sim.yaml").read_text())
+    # free ports (others test on this machine) and the demo's stall tolerances (a shared
+    # machine; the drone keeps 0.2 s)
+    cfg["daemon"].update(connection=f"udpin://127.0.0.1:{mav}", time_scale=speed,
+                         odom_timeout_s=0.5, loop_stall_s=0.35)
+    cfg["arms"]["udp_port"] = arm
+    (out / "sim.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    ap_log = (tmp_path / "autopilot.log").open("wb")
+    ap = subprocess.Popen([sys.executable, "-m", "sim_bridge.mavlink_autopilot", "--world",
+                           "box", "--speed", f"{speed:g}", "--target", f"udp:127.0.0.1:{mav}",
+                           "--bind", f"127.0.0.1:{_free_udp_port()}",
+                           "--arm-feed", f"127.0.0.1:{arm}",
+                           "--truth-out", str(tmp_path / "truth")],
+                          stdout=ap_log, stderr=subprocess.STDOUT, cwd=REPO)
+    try:
+        r = _docker("run", "--rm", "--name", containers("run"), "--network", "host",
+                    "--user", USER, "-v", f"{out}:/data", image,
+                    "snamd", "run", "--config", "/data/sim.yaml", timeout=400, check=False)
+    finally:
+        ap.send_signal(signal.SIGTERM)
+        try:
+            ap.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            ap.kill()
+            ap.wait()
+        ap_log.close()
+    text = r.stdout + r.stderr
+    assert r.returncode == 0, text[-3000:]
+    assert ap.returncode == 0, (tmp_path / "autopilot.log").read_text()[-2000:]
+    _check_clean_output(text)
+    (folder,) = (out / "missions").iterdir()  # WORKDIR /data: ./missions/<UTC stamp>
+    m = json.loads((folder / "metrics.json").read_text())
+    assert m["end_reason"] == "loop_closed" and m["loop_closed"]
+    pts = _check_mission_files(folder, m)
+    truth = json.loads((tmp_path / "truth" / "truth.json").read_text())
+    assert truth.get("first_contact_s") is not None  # the host's physics was touched
+    gt = compute_mission_metrics(load_world("box"), pts, flight_time_s=m["flight_time_s"],
+                                 map_bytes=(folder / "map.ply").stat().st_size)
+    acc = gt["map"]["boxes"][0]["area_accuracy"]
+    print(f"daemon in container, sim autopilot on host at {speed:g}x: loop closed at "
+          f"{m['flight_time_s']:.1f} s, area accuracy {acc:.2%}")
+    assert LOOP_S[0] <= m["flight_time_s"] <= LOOP_S[1]
+    assert acc >= MIN_AREA_ACCURACY
