@@ -16,7 +16,16 @@ Algorithms 1-3 as the ``thesis`` profile runs them (where the text and the pseud
 disagree, the text and the lab's behaviour win, and it is said here):
 
 * Exploration (Alg. 1): setpoint d_step ahead along the exploration line, lateral offset
-  held; the yaw-rate test comes before the force test, as in the pseudo-code.
+  held; the yaw-rate test comes before the force test, as in the pseudo-code. Why first
+  contact takes ~8.8 s to detect in our simulator (measured, box, seeds 0-9: 8.7-8.9 s):
+  the hit at 0.24 m/s (PX4's MPC_XY_P x d_step) peaks at 2.9 N for 0.1 s, which the
+  50-sample moving average turns into 0.6 N; after it the wall holds the vehicle with the
+  setpoint 0.25 m ahead, and a position-only PX4 pushes m (VEL_P x XY_P) d_step = 0.51 N,
+  plus its velocity integrator's m VEL_I XY_P d_step = 0.114 N/s: f_0 = 1.5 N after
+  (1.5 - 0.51) / 0.114 = 8.7 s, as measured (the true force rises at 0.114 N/s). Neither
+  the filter (0.5 s of it) nor the thresholds are the cause; it is PX4's soft position
+  loop under Table 1's d_step, and the thesis' method has no other push (snamd's force
+  feed-forward is the fix, and is snamd's). The thesis profile keeps it.
 * Tactile Turning (Alg. 2): yaw setpoint ramped at psi_dot_c in the direction of the
   yaw-rate spike (fixed at entry: re-testing ``psi_dot > psi_dot_0`` every tick as the
   pseudo-code does would reverse the turn on the second tick, since the commanded
