@@ -172,6 +172,11 @@ class MissionConfig:
     loop_tolerance_m: float = num(0.12, 0.01, 5.0)
     loop_min_travel_m: float = num(2.0, 0.1, 1000.0)
     max_time_s: float = num(600.0, 1.0, 86400.0)
+    give_up_action: str = choice("return", ("return", "hold"),
+                                 "after a give-up: fly back to the last contact point (standing "
+                                 "off by recover_backoff_m) or hold where the vehicle is")
+    search_radius_m: float = num(5.0, 0.2, 1000.0, "Exploration looks for a first contact at "
+                                 "most this far from the start, then returns to it")
 
 
 @dataclass(frozen=True)

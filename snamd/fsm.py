@@ -51,6 +51,14 @@ The ``snamd`` profile keeps those states and adds:
   followed a while, slide ``recover_skip_m`` along its lambda (for a gap only: past the
   trap), explore towards the wall again (at most ``RECOVER_SEARCH_M`` beyond where it was).
   After ``recover_max_attempts`` failures in a row -> Done (stuck gave up);
+* a safe end for every give-up (both profiles): when recovery fails, the vehicle does not
+  stay where the failure left it (often in free air beyond the wall it lost) but flies
+  back, in the Return state, to the last point where it touched a wall, standing off
+  ``recover_backoff_m`` along that contact's normal (beside the wall, not pressing it), and
+  the mission ends there; ``give_up_action: hold`` ends it where it is instead. Exploration
+  looks for a first contact at most ``search_radius_m`` from the start, then returns to the
+  start (end reason ``nothing_found``). A Return that touches anything, arrives or runs
+  out of its time bound ends the mission at once: no give-up flies on into the unknown;
 * loop closure: back within ``loop_tolerance_m`` of the first contact position after at
   least ``loop_min_travel_m`` in contact -> Done (loop closed);
 * explicit end reasons (loop closed, max time, stuck gave up, fault, stopped).
@@ -196,6 +204,16 @@ class SnamFsm:
         self._recover_skip_m = 0.0
         self.recover_t = 0.0
         self.first_contact_xy: np.ndarray | None = None
+        self.start_xy = np.zeros(2)
+        # the safe point of a give-up: where a wall was last touched, and its normal (world)
+        self.last_contact_xy: np.ndarray | None = None
+        self.last_contact_cn_w = np.zeros(2)
+        self._pending_end: EndReason | None = None
+        self._return_origin = np.zeros(2)
+        self._return_dir = np.array([1.0, 0.0])
+        self._return_len_m = 0.0
+        self._return_s = 0.0
+        self._return_deadline_s = 0.0
         self.travel_m = 0.0
         self.last_xy: np.ndarray | None = None
 
@@ -242,11 +260,11 @@ class SnamFsm:
         (``skip``: a trap such as a gap) slide ``recover_skip_m`` along its lambda past it,
         then explore back towards the wall."""
         if not self.ms.recover_enabled:
-            self._finish(EndReason.STUCK_GAVE_UP, t, events, pos)
+            self._give_up(EndReason.STUCK_GAVE_UP, t, events, pos, why)
             return
         if self.recover_attempts >= self.ms.recover_max_attempts:
             events.append(f"stuck: {why}; {self.recover_attempts} recoveries did not help")
-            self._finish(EndReason.STUCK_GAVE_UP, t, events, pos)
+            self._give_up(EndReason.STUCK_GAVE_UP, t, events, pos, why)
             return
         self.recover_attempts += 1
         self.progress_cells_since_recover = 0
@@ -261,6 +279,67 @@ class SnamFsm:
         self.recover_t = t
         events.append(f"recover attempt {self.recover_attempts}: {why}")
         self._enter(State.RECOVER, t, events, why)
+
+    def _give_up(self, reason: EndReason, t: float, events: list[str], pos: np.ndarray,
+                 why: str) -> None:
+        """End the mission safely: fly back to the safe point first (``give_up_action``).
+
+        The safe point is where a wall was last touched, stood off ``recover_backoff_m``
+        along that contact's normal, or the start if nothing was ever touched: ground the
+        vehicle has flown, so the straight way back is known free as far as the flight
+        knows; any contact on the way ends the mission there.
+        """
+        if self.ms.give_up_action == "hold":
+            self._finish(reason, t, events, pos)
+            return
+        if self.last_contact_xy is not None:
+            target = self.last_contact_xy - self.ms.recover_backoff_m * self.last_contact_cn_w
+        else:
+            target = self.start_xy.copy()
+        to = target - pos
+        self._pending_end = reason
+        self._return_origin = pos.copy()
+        self._return_len_m = float(np.linalg.norm(to))
+        self._return_dir = to / self._return_len_m if self._return_len_m > 1e-9 \
+            else np.array([1.0, 0.0])
+        self._return_s = 0.0
+        self._return_deadline_s = t + self.RETURN_TIME_FACTOR * self._return_len_m / \
+            self.ctl.explore_speed_m_s + self.RETURN_SETTLE_S
+        events.append(f"giving up ({why}): back to ({target[0]:.3f}, {target[1]:.3f})")
+        self._enter(State.RETURN, t, events, reason.value)
+
+    def _return(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
+                events: list[str]) -> None:
+        """Fly the straight line back at the exploration speed, yaw held; the mission ends
+        on arrival, on anything in the way (safer to stop beside it than push on) or at the
+        deadline (twice the flight time at that speed, plus a settle).
+
+        In the way means pushing back against the direction of travel: a give-up in
+        contact starts with the wall it leaves pressing the vehicle *along* it.
+        """
+        th = self.th
+        s_proj = float((pos - self._return_origin) @ self._return_dir)
+        self._return_s = min(self._return_s + self.ctl.explore_speed_m_s * inp.dt_s,
+                             s_proj + th.d_step_m, self._return_len_m)
+        self._return_s = max(self._return_s, min(s_proj, self._return_len_m))
+        self.sp_xy = self._return_origin + self._return_s * self._return_dir
+        if self._return_s < self._return_len_m:
+            self.vel_ff = self.ctl.explore_speed_m_s * self._return_dir
+        end = self._return_origin + self._return_len_m * self._return_dir
+        why = None
+        if float((rot @ f) @ self._return_dir) < -th.f_contact_n:
+            why = "touched something on the way back: holding here"
+        elif float(np.linalg.norm(pos - end)) < self.RETURN_ARRIVED_M:
+            why = "back at the safe point"
+        elif inp.t_s >= self._return_deadline_s:
+            why = "safe point not reached in time: holding here"
+        if why is not None:
+            events.append(why)
+            self._finish(self._pending_end or EndReason.STUCK_GAVE_UP, inp.t_s, events, pos)
+
+    RETURN_ARRIVED_M = 0.05
+    RETURN_TIME_FACTOR = 2.0
+    RETURN_SETTLE_S = 5.0
 
     def _note_progress(self, pos: np.ndarray, dt: float) -> None:
         """New ground covered in contact = progress (a coarse visited-cell set)."""
@@ -294,6 +373,7 @@ class SnamFsm:
         self.yaw_sp = wrap_2pi(yaw_rad)
         self.sp_xy = np.asarray(pos_xy, float).copy()
         self.last_xy = self.sp_xy.copy()
+        self.start_xy = self.sp_xy.copy()
         self._start_exploration(t_s, self.sp_xy, rot_body_to_world(yaw_rad) @ [1.0, 0.0],
                                 events, "mission start")
         return events
@@ -343,6 +423,10 @@ class SnamFsm:
                     float((pos - self.line_origin) @ self.line_dir) > self._explore_limit_m:
                 self._start_recover(inp.t_s, pos, inp.yaw_rad, events,
                                     "no wall where it was after a recovery")
+            elif self.first_contact_xy is None and \
+                    float(np.linalg.norm(pos - self.start_xy)) > self.ms.search_radius_m:
+                self._give_up(EndReason.NOTHING_FOUND, inp.t_s, events, pos,
+                              f"nothing touched within {self.ms.search_radius_m:g} m")
             else:
                 s_proj = float((pos - self.line_origin) @ self.line_dir)
                 if self.frontier_advance:
@@ -363,6 +447,8 @@ class SnamFsm:
             self._turn(inp, f, pos, rot, dt, events)
         elif st == State.RECOVER:
             self._recover(inp, pos, events)
+        elif st == State.RETURN:
+            self._return(inp, f, pos, rot, events)
         # DONE: hold sp_xy / yaw_sp
 
         if self.state == State.TACTILE_TRAVERSAL and st == State.TACTILE_TRAVERSAL:
@@ -464,6 +550,9 @@ class SnamFsm:
         f_n = -float(f @ AXES[self.cn])
         in_contact = f_n >= th.f_release_n
         self.lost_s = 0.0 if in_contact else self.lost_s + inp.dt_s
+        if in_contact:
+            self.last_contact_xy = pos.copy()
+            self.last_contact_cn_w = rot @ AXES[self.cn]
         settled = inp.t_s - self.t_state >= th.contact_settle_s
         if self.thesis_turning:
             if abs(inp.yaw_rate_rad_s) > th.yaw_rate_turn_rad_s:

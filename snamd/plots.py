@@ -25,6 +25,7 @@ STATE_COLOURS: dict[int, str] = {
     State.TACTILE_TRAVERSAL: "#2ca02c",
     State.RECOVER: "#9467bd",
     State.DONE: "#000000",
+    State.RETURN: "#7f7f7f",
 }
 _UNKNOWN_STATE_COLOUR = "#bcbd22"
 MAP_COLOUR = "#d62728"

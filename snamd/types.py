@@ -22,6 +22,7 @@ class State(enum.IntEnum):
     TACTILE_TRAVERSAL = 3
     RECOVER = 4
     DONE = 5           # holding position, mission over (see EndReason)
+    RETURN = 6         # given up: flying back to a safe point, the end reason decided
 
 
 class EndReason(enum.Enum):
@@ -30,6 +31,7 @@ class EndReason(enum.Enum):
     STUCK_GAVE_UP = "stuck_gave_up"
     FAULT = "fault"
     STOPPED = "stopped"     # the caller ended it (pilot, signal, end of recording)
+    NOTHING_FOUND = "nothing_found"   # no contact within mission.search_radius_m of the start
 
 
 @dataclass(frozen=True)

@@ -248,6 +248,8 @@ ERRORS = [
     ({"vehicle": {"arm_neutral_deg": [math.nan, 0, 0, 0]}}, "vehicle.arm_neutral_deg[0]",
      "[-30, 30]"),
     ({"wrench": {"source": "magic"}}, "wrench.source", "fused, odometry, arms"),
+    ({"mission": {"give_up_action": "land"}}, "mission.give_up_action", "return, hold"),
+    ({"mission": {"search_radius_m": 0.0}}, "mission.search_radius_m", "[0.2, 1000]"),
     ({"mapping": {"mapper": 3}}, "mapping.mapper", "string"),
     ({"thresholds": 5}, "thresholds", "mapping"),
     ({"profile": "lab"}, "profile", "snamd, thesis"),

@@ -750,10 +750,11 @@ def test_snamd_contact_lost_without_an_edge_recovers():
 # --------------------------------------------------------------------------- snamd: endings
 
 
-def snagged_wall_run(max_attempts: int | None = None, stuck_s: float = 0.5):
+def snagged_wall_run(max_attempts: int | None = None, stuck_s: float = 0.5,
+                     give_up: str = "hold"):
     """A wall on +X (world +x at yaw 0) at x = 0.5. In Traversal the vehicle is snagged
     (it does not move); otherwise it tracks its setpoints but cannot pass the wall."""
-    mission = {"stuck_time_s": stuck_s}
+    mission = {"stuck_time_s": stuck_s, "give_up_action": give_up}
     if max_attempts is not None:
         mission["recover_max_attempts"] = max_attempts
     d = Drive("snamd", pos=(0.0, 0.0), yaw=0.0, mission=mission)
@@ -799,6 +800,81 @@ def test_snamd_no_recover_attempts_allowed_gives_up_at_once():
     assert "0 recoveries did not help" in events[-2]
     # it gave up where it stuck, at the wall, after stuck_time_s without progress
     assert d.pos[0] == pytest.approx(0.5) and d.pos[1] == 0.0
+    np.testing.assert_array_equal(d.out.setpoint_xy_m, d.pos)
+
+
+@pytest.mark.parametrize("max_attempts", [0, 3])
+def test_snamd_give_up_returns_to_the_last_contact_standing_off(max_attempts):
+    """The default give-up flies back to where the wall was last touched (x = 0.5, normal
+    +x), stood off recover_backoff_m from it, and the mission ends there, holding."""
+    d, events = snagged_wall_run(max_attempts=max_attempts, give_up="return")
+    backoff = d.cfg.mission.recover_backoff_m
+    assert any(e.startswith("giving up") for e in events)
+    assert "state TACTILE_TRAVERSAL -> RETURN (stuck_gave_up)" in events or \
+        "state EXPLORATION -> RETURN (stuck_gave_up)" in events
+    assert events[-2] == "back at the safe point"
+    out = d.out
+    assert out.state == State.DONE and out.end_reason == EndReason.STUCK_GAVE_UP
+    np.testing.assert_allclose(d.pos, [0.5 - backoff, 0.0],
+                               atol=SnamFsm.RETURN_ARRIVED_M + 1e-9)
+    pos = d.pos.copy()
+    for _ in range(5):                                           # holds there
+        out = d.step(pos=pos + [0.05, 0.05])
+        assert out.state == State.DONE
+        np.testing.assert_array_equal(out.setpoint_xy_m, pos)
+
+
+def return_run(radius_m: float = 1.0, give_up: str = "return", block_at: float | None = None,
+               yaw: float = 0.7):
+    """Free space (a wall only where ``block_at`` says, as a distance back along the
+    return): the exploration line runs out at ``radius_m`` from the start."""
+    d = Drive("snamd", pos=(1.0, 2.0), yaw=yaw,
+              mission={"search_radius_m": radius_m, "give_up_action": give_up})
+    start = d.pos.copy()
+    states, far, events = [], 0.0, []
+    returned_from = None
+    for _ in range(20000):
+        f = (0.0, 0.0)
+        if returned_from is not None and block_at is not None and \
+                np.linalg.norm(d.pos - returned_from) >= block_at:
+            f = tuple(d.rot.T @ ((start - returned_from) / np.linalg.norm(start - returned_from)
+                                 * -3.0))
+        out = d.step(f=f)
+        events += out.events
+        states.append(out.state)
+        if out.state == State.RETURN and returned_from is None:
+            returned_from = d.pos.copy()
+        if out.state == State.DONE:
+            break
+        d.track()
+        far = max(far, float(np.linalg.norm(d.pos - start)))
+    return d, start, states, far, events
+
+
+def test_exploration_is_bounded_by_the_search_radius_and_returns_to_the_start():
+    d, start, states, far, events = return_run(radius_m=1.0)
+    assert d.out.end_reason == EndReason.NOTHING_FOUND
+    assert "giving up (nothing touched within 1 m): back to" in " ".join(events)
+    # Exploration, then Return, then Done: never anything else
+    seq = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
+    assert seq == [State.EXPLORATION, State.RETURN, State.DONE]
+    assert far <= 1.0 + d.th.d_step_m
+    assert np.linalg.norm(d.pos - start) <= SnamFsm.RETURN_ARRIVED_M
+
+
+def test_search_radius_with_hold_ends_where_the_radius_is_crossed():
+    d, start, states, far, events = return_run(radius_m=1.0, give_up="hold")
+    assert State.RETURN not in states
+    assert d.out.state == State.DONE and d.out.end_reason == EndReason.NOTHING_FOUND
+    assert 1.0 < np.linalg.norm(d.pos - start) <= 1.0 + 0.2 * DT + 1e-9
+
+
+def test_something_in_the_way_back_ends_the_return_there():
+    d, start, states, far, events = return_run(radius_m=1.0, block_at=0.4)
+    assert d.out.end_reason == EndReason.NOTHING_FOUND
+    assert events[-2] == "touched something on the way back: holding here"
+    gone = np.linalg.norm(d.pos - start)
+    assert 0.55 <= gone <= 0.65            # stopped 0.4 m into the 1 m way back
     np.testing.assert_array_equal(d.out.setpoint_xy_m, d.pos)
 
 

@@ -31,6 +31,7 @@ import yaml
 
 from sim_bridge.metrics import OUTLINE_SPACING_M
 from sim_bridge.worlds import World, bundled_worlds, load_world
+from snamd.config import config_from_dict, load_config
 from snamd.types import EndReason, State
 
 # --------------------------------------------------------------------- the issue's targets
@@ -53,7 +54,8 @@ SLOT_GUARD_GAP_TO_TRAVERSAL_MAX_S = 15.0  # gap reached -> traversing block2's f
 SLOT_GUARD_GAP_APPROACH_M = 0.1           # "reached the gap": y > top of block1 - 0.1
 SLOT_GUARD_ON_FACE_MARGIN_M = 0.1         # "on block2's face": y > bottom of block2 + 0.1
 # free flight
-EMPTY_FLIGHT_S = 60.0                     # empty, 60 s: no contact, end_reason max_time
+EMPTY_FLIGHT_S = 60.0                     # empty, 60 s: no contact, end_reason nothing_found
+EMPTY_HOME_M = 0.1                        # ... back within 0.1 m of the start
 # robustness
 SMOKE_MAX_TIME_S = 40.0                   # every world runs to an explicit end reason
 
@@ -457,15 +459,46 @@ def test_slot_guard_gap_to_traversal_time(slot_guard):
 
 def test_empty_no_contact(empty):
     st = _trajectory(empty)["state"]
-    assert np.all(st[:-1] == int(State.EXPLORATION)), "left Exploration"
-    assert st[-1] in (int(State.EXPLORATION), int(State.DONE))
+    changes = [int(s) for i, s in enumerate(st) if i == 0 or s != st[i - 1]]
+    assert changes == [int(State.EXPLORATION), int(State.RETURN), int(State.DONE)]
     assert empty.metrics["first_traversal_s"] is None
     assert empty.metrics["map"]["points"] == 0
 
 
-def test_empty_ends_max_time(empty):
-    assert empty.end_reason == EndReason.MAX_TIME
-    assert empty.metrics["flight_time_s"] == pytest.approx(EMPTY_FLIGHT_S, abs=2 * TICK_S)
+def test_a_give_up_in_the_physics_ends_beside_the_wall_it_touched(tmp_path):
+    """A give-up (no recovery allowed, stuck after 0.3 s on the box's first face) flies
+    back to where the wall was last touched, stood off recover_backoff_m, and holds there:
+    beside the box, not in free space."""
+    from snamd.sim_runner import run_sim
+
+    cfg = config_from_dict({"mission": {"recover_max_attempts": 0, "stuck_time_s": 0.3}})
+    world = load_world("box")
+    res = run_sim(world, cfg, tmp_path / "gave_up", seed=SEED, max_time_s=40.0,
+                  write_png=False, record=False)
+    assert res.end_reason == EndReason.STUCK_GAVE_UP
+    assert any(e == "back at the safe point" for _, e in res.events)
+    tr = _trajectory(Mission(world, tmp_path / "gave_up", res.metrics, res.end_reason,
+                             res.map_points, res.events))
+    in_contact = tr["state"] == int(State.TACTILE_TRAVERSAL)
+    last_touch_x = tr["x_m"][in_contact][-1]
+    end_xy = np.array([tr["x_m"][-1], tr["y_m"][-1]])
+    # the box's face is at x = 1.0, square to the start heading: the stand-off is along -x
+    assert end_xy[0] == pytest.approx(last_touch_x - cfg.mission.recover_backoff_m, abs=0.06)
+    assert abs(end_xy[1] - tr["y_m"][in_contact][-1]) < 0.06
+    assert 1.0 - end_xy[0] == pytest.approx(GUARD_REACH_M + cfg.mission.recover_backoff_m,
+                                            abs=FACE_X_TOL_M)
+
+
+def test_empty_search_is_bounded_and_ends_back_at_the_start(empty):
+    """Nothing to touch: Exploration goes at most search_radius_m out, then flies home."""
+    tr = _trajectory(empty)
+    xy = np.column_stack([tr["x_m"], tr["y_m"]])
+    start = np.array(empty.world.start_xy_m)
+    radius = load_config(None, PROFILE).mission.search_radius_m
+    assert empty.end_reason == EndReason.NOTHING_FOUND
+    assert np.linalg.norm(xy - start, axis=1).max() <= radius + 0.25
+    assert np.linalg.norm(xy[-1] - start) <= EMPTY_HOME_M
+    assert empty.metrics["flight_time_s"] < EMPTY_FLIGHT_S
 
 
 # --------------------------------------------------------------------- command line
