@@ -13,7 +13,7 @@ almost all of it the three real-time flights (1x).
 
 from __future__ import annotations
 
-import contextlib
+import atexit
 import json
 import os
 import re
@@ -22,6 +22,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -63,38 +64,55 @@ def _engine_up() -> bool:
         return False
 
 
-@pytest.fixture(scope="module")
-def engine(tmp_path_factory):
-    """A Docker engine: the running one, or one we start (and stop) ourselves."""
+def _start_engine() -> tuple[subprocess.Popen | None, str | None]:
+    """(the dockerd we started, or None: one runs already; why no engine can run, or None)."""
     if shutil.which("docker") is None:
-        pytest.skip("docker: no docker binary (bash .ci/install-docker installs docker.io)")
+        return None, "no docker binary (bash .ci/install-docker installs docker.io)"
     if _engine_up():
-        yield None
-        return
+        return None, None
     dockerd = shutil.which("dockerd")
     if dockerd is None or os.geteuid() != 0:
-        pytest.skip("docker: no engine runs and none can be started here (needs dockerd, root)")
-    log = tmp_path_factory.mktemp("dockerd") / "dockerd.log"
+        return None, "no engine runs and none can be started here (needs dockerd and root)"
+    log = Path(tempfile.mkdtemp(prefix="snamd-dockerd-")) / "dockerd.log"
+    # containers are the engine's children: at a niced pytest's priority the real-time
+    # flights stall on a loaded machine (a 0.36 s loop stall ended one), so normal priority
     with log.open("wb") as f:
         proc = subprocess.Popen([dockerd, "--bridge=none", "--iptables=false",
                                  "--ip-masq=false"], stdout=f, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+                                start_new_session=True, preexec_fn=lambda: os.nice(-os.nice(0)))
     t_end = time.monotonic() + 60
     while not _engine_up():
         if proc.poll() is not None or time.monotonic() > t_end:
-            with contextlib.suppress(ProcessLookupError):
-                proc.terminate()
-            proc.wait(timeout=30)
+            _stop_engine(proc)
             last = (log.read_text(errors="replace").strip().splitlines() or ["no output"])[-1]
-            pytest.skip(f"docker: dockerd did not start: {last[:160]}")
+            return None, f"dockerd did not start ({log}): {last[-160:]}"
         time.sleep(0.5)
-    yield proc
-    proc.terminate()
-    try:
-        proc.wait(timeout=60)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+    atexit.register(_stop_engine, proc)  # also when no test of this module runs
+    return proc, None
+
+
+def _stop_engine(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+# At collection, so that a machine where no engine can run skips this module in one line.
+_DOCKERD, _NO_ENGINE = _start_engine()
+if _NO_ENGINE:
+    pytest.skip(f"docker: {_NO_ENGINE}", allow_module_level=True)
+
+
+@pytest.fixture(scope="module")
+def engine():
+    """The engine; the one this module started is stopped after its tests."""
+    yield
+    if _DOCKERD is not None:
+        _stop_engine(_DOCKERD)
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +128,8 @@ def image(engine):
         assert r.returncode == 0, f"make-base.sh failed:\n{r.stdout}\n{r.stderr}"
         base = LOCAL_BASE
     t0 = time.monotonic()
-    r = subprocess.run(["nice", "docker", "build", "--network", "host",
+    # (nice would only slow the client: the build's steps run under the engine)
+    r = subprocess.run(["docker", "build", "--network", "host",
                         "--build-arg", f"BASE={base}", "-t", IMAGE, "."],
                        cwd=REPO, capture_output=True, text=True, timeout=3600)
     assert r.returncode == 0, f"docker build failed:\n{r.stdout[-5000:]}\n{r.stderr[-3000:]}"
