@@ -26,7 +26,7 @@ prints (and writes) the table of such a log without flying (a partial run's figu
 Usage: .venv/bin/python benchmarks/world_suite.py [--families rectangle,round]
        [--worlds 10] [--seeds 2] [--world-seed0 0] [--profile snamd] [--max-time S]
        [--jobs N] [--out benchmarks/results/world_suite.md] [--log FILE.jsonl]
-       [--keep DIR] [--table-from FILE.jsonl]
+       [--keep DIR] [--table-from FILE.jsonl] [--note TEXT]
 """
 
 from __future__ import annotations
@@ -276,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep", type=Path, default=None, help="keep the mission folders here")
     ap.add_argument("--table-from", type=Path, default=None,
                     help="no flights: the table of a --log file")
+    ap.add_argument("--note", default="", help="a sentence added under the header")
     args = ap.parse_args(argv)
     command = "benchmarks/world_suite.py " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
@@ -326,6 +327,8 @@ def main(argv: list[str] | None = None) -> int:
         note = (f"{len(rows)} flights ({len(fams)} families x {args.worlds} worlds from seed "
                 f"{args.world_seed0} x {args.seeds} sim seeds), profile {args.profile}, time "
                 f"limit {limit}; {wall:.0f} s wall on {args.jobs} worker processes.")
+    if args.note:
+        note += " " + args.note
     print()
     print(summary_table(rows))
     if args.out is not None:
