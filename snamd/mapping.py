@@ -4,11 +4,11 @@ One interface, two mappers. The core calls ``update`` every tick while mapping i
 (armed and the force above f_map, released below f_map_stop on both axes).
 
 * :class:`BlockMapper` - the thesis' Algorithm 4, a faithful baseline: a 0.25 x 0.08 x
-  0.5 m block of points (10,000) centred 0.21 m along C_n (the bounding-box edge of the
-  CAD model), and a right-angled corner block (30,000) centred 0.417 m along the bisector
-  of the old and new C_n when lambda changes. The thesis does not say how often a block is
-  added; we add one each time the vehicle has moved a block length (0.25 m) since the last
-  block, which gives the continuous band of its Figure 22.
+  0.5 m block of points (10,000) behind the wall from the bounding-box edge 0.21 m along
+  C_n, one per block length travelled, at the thesis' 30 Hz, and a right-angled corner
+  block (30,000) with its vertex on the corner where lambda turns in the world; where this
+  departs from the text (a block centred on the edge, a corner block 0.417 m along the
+  bisector) and why, see the class.
 * :class:`ContactMapper` - ours: the actual contact point on the rim of each touching guard,
   ``c_i + r_g * (-f_i / |f_i|)`` in the body frame (a circular guard touches where the
   force through its centre meets the rim), with ``c_i`` the guard centre *after* the arm's
