@@ -981,13 +981,17 @@ class Daemon:
                            end_reason: EndReason, end_why: str, action: str, t: float,
                            events, first_traversal_t) -> None:
         """The vehicle first, then the core's last points and the files, each step on its
-        own so one failing does not skip the others."""
+        own so one failing does not skip the others.
+
+        The Hold goes out first; its acknowledgement (0.7 s from a loaded autopilot,
+        measured) is awaited while the files are written, not before: a stop must end
+        within 2 s."""
         level = logging.INFO if end_reason != EndReason.FAULT else logging.ERROR
         log.log(level, "t=%.2f %s", t, end_why)
         if action == "land" and not await self.link.land():
             action = "hold"
-        if action == "hold":
-            await self._hold()
+        holding = asyncio.ensure_future(self._hold()) if action == "hold" else None
+        await asyncio.sleep(0)          # the Hold's command is on its way before the files
 
         def step(what: str, fn, *args):
             try:
@@ -1017,10 +1021,13 @@ class Daemon:
         title = f"snamd {self.d.mode} - profile {cfg.profile} - {end_reason.value}"
         await self._off_loop(write_plot, folder / "map.png", files.traj, files.all_points(),
                              None, title)
+        if holding is not None:
+            await holding
         log.info("mission folder: %s (%d map points; %d durable in map.ply)", folder,
                  core.points_total, files.map.points_written)
         self._mission_log(None)
-        gc.collect()                # the full pass the mission went without
+        if not self.stop_reason:    # (stopping, the process ends: no use for it)
+            gc.collect()            # the full pass the mission went without
 
     async def _off_loop(self, fn, *args):
         """Run ``fn`` on a worker thread while the loop keeps the systemd watchdog fed."""

@@ -4,8 +4,9 @@
 take-off and hover calibration, waiting for the pilot, flying) with exit 0 and one log
 line; ``snamd sim`` and ``snamd demo`` must end a mission in flight through the core's
 stop (end reason ``stopped``) and still write every mission file, exit 0, no traceback.
-The 2 s is the requirement itself (issue 16), not a tuned figure: the daemon takes well
-under half of it here (the report of each test prints its time, ``-s``).
+The 2 s is the requirement itself (issue 16), not a tuned figure; each test prints its
+measured time (``-s``): 0.1-0.9 s while connecting or waiting, 0.9-1.8 s in flight (map.png)
+on this 2-core VM shared with other jobs.
 """
 
 from __future__ import annotations
@@ -183,7 +184,9 @@ def test_run_stops_promptly_while_waiting_for_the_pilot_and_sends_nothing(tmp_pa
 
 
 def test_run_stops_promptly_in_flight_holds_and_writes_every_file(tmp_path):
-    run = _start(tmp_path, "flying")
+    # at 1x, as on the drone: the sim autopilot at 3x takes a third of this 2-core VM's CPU
+    # from the wind-up (map.png is ~0.4 s of CPU)
+    run = _start(tmp_path, "flying", speed=1.0)
     _wait_mission_time(run, 10.0)
     _daemon_stops(run, signal.SIGINT, "flying the mission")
     m = json.loads((run.out / "metrics.json").read_text())
