@@ -5,7 +5,7 @@ take-off and hover calibration, waiting for the pilot, flying) with exit 0 and o
 line; ``snamd sim`` and ``snamd demo`` must end a mission in flight through the core's
 stop (end reason ``stopped``) and still write every mission file, exit 0, no traceback.
 The 2 s is the requirement itself (issue 16), not a tuned figure; each test prints its
-measured time (``-s``): 0.1-0.9 s while connecting or waiting, 0.9-1.8 s in flight (map.png)
+measured time (``-s``): 0.1-1.5 s while connecting or waiting, 0.7-0.8 s in flight at 1x
 on this 2-core VM shared with other jobs.
 """
 
