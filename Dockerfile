@@ -9,12 +9,13 @@
 #       (outputs in ./out/box; --user lets the container write to a folder you own)
 #   docker run --rm -v snamd-data:/data snamd                       # a named volume instead
 #   docker run --rm --user "$(id -u):$(id -g)" -v "$PWD/out:/data" snamd \
-#       snamd sim --world corners --out /data/corners               # lock-step, ~20x real time
-# The daemon alone against an autopilot outside the container (the sim autopilot or PX4
-# SITL on the host, MAVLink on UDP 14540, arm feed 14561); missions go to ./out/missions/:
+#       snamd sim --world corners --out /data/corners               # lock-step, faster
+# The daemon alone against an autopilot outside the container (the sim autopilot on the
+# host, MAVLink on UDP 14540, arm feed 14561); missions go to ./out/missions/ (README:
+# out/sim.yaml is configs/sim.yaml with the demo's stall limits for a loaded machine):
 #   python -m sim_bridge.mavlink_autopilot --world box --truth-out out/truth &
 #   docker run --rm --network host --user "$(id -u):$(id -g)" -v "$PWD/out:/data" snamd \
-#       snamd run --config /opt/snamd/configs/sim.yaml
+#       snamd run --config /data/sim.yaml        (or /opt/snamd/configs/sim.yaml)
 # `docker stop` sends SIGTERM: the mission is stopped (Hold) and every file written.
 ARG BASE=python:3.11-slim
 FROM ${BASE}

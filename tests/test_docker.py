@@ -40,11 +40,16 @@ IMAGE = "snamd:pytest"
 UPSTREAM_BASE = "python:3.11-slim"
 LOCAL_BASE = "snamd-base:bookworm-py3.11"
 MAX_IMAGE_MB = 700
-# the box, measured in the container: loop closed at 65.6-67.6 s, 98.98-99.12 % area accuracy
+# the box, measured in the container: loop closed at 65.2-68.5 s, 98.83-99.16 % area accuracy
 MIN_AREA_ACCURACY = 0.98
 LOOP_S = (55.0, 80.0)
 # a uid:gid in no passwd of the image (HOME must still work) unless we are not root
 USER = f"{os.getuid()}:{os.getgid()}" if os.getuid() else "12345:12345"
+# The daemon-only test is about the container, not the stall reactions (timed by the fault
+# tests): it flies with the widest limits, since this shared 2-core VM at a load of 10 has
+# stalled a loop 0.36 s (the demo's limit is 0.35 s). The demo has no option for them
+# (its --config also goes to the sim autopilot, which rejects a daemon section).
+WIDE_LIMITS = {"odom_timeout_s": 1.0, "loop_stall_s": 0.9}
 NAME = f"snamd-pytest-{os.getpid()}"
 
 
@@ -214,12 +219,17 @@ def test_image_is_slim_and_installed_from_the_lock(image):
 
 def test_default_command_flies_the_box(image, containers, tmp_path):
     """The Dockerfile's first example, with a --user in no passwd of the image."""
-    out = _out_dir(tmp_path, "out")
-    t0 = time.monotonic()
-    r = _docker("run", "--rm", "--name", containers("demo"), "--user", USER,
-                "-v", f"{out}:/data", image, timeout=600, check=False)
-    wall = time.monotonic() - t0
-    text = r.stdout + r.stderr
+    for attempt in (1, 2):  # once more only when a stall reaction ended the first flight
+        out = _out_dir(tmp_path, f"out{attempt}")
+        t0 = time.monotonic()
+        r = _docker("run", "--rm", "--name", containers(f"demo{attempt}"), "--user", USER,
+                    "-v", f"{out}:/data", image, timeout=600, check=False)
+        wall = time.monotonic() - t0
+        text = r.stdout + r.stderr
+        if attempt == 1 and (why := _stall_fault(text)):
+            print(f"default command: {why} (host load): flying it again")
+            continue
+        break
     assert r.returncode == 0, text[-3000:]
     _check_clean_output(text)
     m = json.loads((out / "box" / "metrics.json").read_text())
@@ -236,19 +246,26 @@ def test_default_command_flies_the_box(image, containers, tmp_path):
 def test_docker_stop_mid_flight_writes_every_file(image, containers, tmp_path):
     """SIGTERM from `docker stop` (through tini) stops the mission cleanly, well within
     Docker's 10 s before its SIGKILL (exit 137)."""
-    out = _out_dir(tmp_path, "out")
-    name = containers("stop")
-    _docker("run", "-d", "--name", name, "--user", USER, "-v", f"{out}:/data", image)
-    t_end = time.monotonic() + 180
-    mission_t = 0.0
-    while mission_t < 15.0:  # past the first contact (~7 s): the map has points
+    for attempt in (1, 2):  # once more only when a stall reaction ended the first flight
+        out = _out_dir(tmp_path, f"out{attempt}")
+        name = containers(f"stop{attempt}")
+        _docker("run", "-d", "--name", name, "--user", USER, "-v", f"{out}:/data", image)
+        t_end = time.monotonic() + 180
+        mission_t = 0.0
+        while mission_t < 15.0:  # past the first contact (~7 s): the map has points
+            logs = _docker("logs", name, check=False)
+            times = re.findall(r"progress t=\s*([\d.]+) s", logs.stdout + logs.stderr)
+            mission_t = float(times[-1]) if times else 0.0
+            if _docker("inspect", "-f", "{{.State.Running}}", name).stdout.strip() != "true":
+                break
+            assert time.monotonic() < t_end, f"no progress:\n{logs.stdout[-2000:]}"
+            time.sleep(0.5)
+        else:
+            break
         logs = _docker("logs", name, check=False)
-        times = re.findall(r"progress t=\s*([\d.]+) s", logs.stdout + logs.stderr)
-        mission_t = float(times[-1]) if times else 0.0
-        running = _docker("inspect", "-f", "{{.State.Running}}", name).stdout.strip()
-        assert running == "true", f"the demo ended before the stop:\n{logs.stdout[-2000:]}"
-        assert time.monotonic() < t_end, f"no progress:\n{logs.stdout[-2000:]}"
-        time.sleep(0.5)
+        why = _stall_fault(logs.stdout)
+        assert attempt == 1 and why, f"the demo ended before the stop:\n{logs.stdout[-2000:]}"
+        print(f"docker stop: {why} (host load) before the stop: flying it again")
     t0 = time.monotonic()
     _docker("stop", name, timeout=60)
     stop_s = time.monotonic() - t0
@@ -264,6 +281,13 @@ def test_docker_stop_mid_flight_writes_every_file(image, containers, tmp_path):
     assert not m["loop_closed"] and m["end_reason"] and m["end_reason"] != "loop_closed"
     pts = _check_mission_files(out / "box", m)
     assert len(pts) > 0
+
+
+def _stall_fault(text: str) -> str | None:
+    """The daemon's stall reaction ended the demo (this shared VM's load, not the image)."""
+    m = re.search(r"(control loop stalled [\d.]+ s|odometry stale for more than [\d.]+ s)",
+                  text)
+    return m.group(1) if m else None
 
 
 def _free_udp_port() -> int:
@@ -282,10 +306,9 @@ def test_daemon_in_container_against_host_autopilot(image, containers, tmp_path)
     out = _out_dir(tmp_path, "out")
     mav, arm = _free_udp_port(), _free_udp_port()
     cfg = yaml.safe_load((REPO / "configs" / "sim.yaml").read_text())
-    # free ports (others test on this machine) and the demo's stall tolerances (a shared
-    # machine; the drone keeps 0.2 s)
+    # free ports: others test on this machine
     cfg["daemon"].update(connection=f"udpin://127.0.0.1:{mav}", time_scale=speed,
-                         odom_timeout_s=0.5, loop_stall_s=0.35)
+                         **WIDE_LIMITS)
     cfg["arms"]["udp_port"] = arm
     (out / "sim.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     ap_log = (tmp_path / "autopilot.log").open("wb")
