@@ -12,7 +12,7 @@
 #       snamd sim --world corners --out /data/corners               # lock-step, faster
 # The daemon alone against an autopilot outside the container (the sim autopilot on the
 # host, MAVLink on UDP 14540, arm feed 14561); missions go to ./out/missions/ (README:
-# out/sim.yaml is configs/sim.yaml with the demo's stall limits for a loaded machine):
+# out/sim.yaml is configs/sim.yaml with wider stall limits for a loaded machine):
 #   python -m sim_bridge.mavlink_autopilot --world box --truth-out out/truth &
 #   docker run --rm --network host --user "$(id -u):$(id -g)" -v "$PWD/out:/data" snamd \
 #       snamd run --config /data/sim.yaml        (or /opt/snamd/configs/sim.yaml)
