@@ -14,13 +14,16 @@ recording and the daemon's log; ``sim/`` holds the autopilot's log and ground tr
 SIGTERM and SIGINT (``docker stop``, Ctrl-C) stop it as they stop the daemon on the drone:
 the signal is passed to the daemon (Hold, its files), then the autopilot is stopped and the
 metrics and map.png are made as after any end; exit 0. The children run in process groups of
-their own, so a terminal's Ctrl-C reaches this process only and the order holds.
+their own, so a terminal's Ctrl-C reaches this process only and the order holds. On Linux
+each child also gets SIGTERM when this process dies, however it dies (SIGKILL, OOM): a
+group of its own would otherwise leave the autopilot flying on, orphaned, for ever.
 """
 
 from __future__ import annotations
 
 import contextlib
 import csv
+import ctypes
 import datetime as _dt
 import json
 import os
@@ -102,6 +105,20 @@ def _read_trajectory(path: Path) -> SimpleNamespace:
     return SimpleNamespace(t=t, xy=xy, state=st)
 
 
+_PR_SET_PDEATHSIG = 1     # linux/prctl.h
+try:      # resolved here, not in the forked child (dlopen after a fork can deadlock)
+    _prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform == "linux" else None
+except (OSError, AttributeError):  # pragma: no cover - a libc without prctl
+    _prctl = None
+
+
+def _term_with_parent() -> None:
+    """In the forked child, before exec: SIGTERM when the parent dies (Linux; elsewhere
+    a no-op). Runs between fork and exec, so it only calls prctl."""
+    if _prctl is not None:
+        _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+
+
 class DemoRun:
     """The two processes of a demo mission; tests drive faults through :meth:`control`."""
 
@@ -158,9 +175,11 @@ class DemoRun:
         # this process, which stops the daemon first (Hold, files) and the autopilot after;
         # had the autopilot got the SIGINT too, the daemon's Hold would go unanswered
         self.ap = subprocess.Popen(self.ap_cmd, stdout=self._ap_log, stderr=subprocess.STDOUT,
-                                   env=self.env, process_group=0)
+                                   env=self.env, process_group=0,
+                                   preexec_fn=_term_with_parent)
         self.dm = subprocess.Popen(self.d_cmd, stdout=subprocess.PIPE,
-                                   stderr=subprocess.STDOUT, env=self.env, process_group=0)
+                                   stderr=subprocess.STDOUT, env=self.env, process_group=0,
+                                   preexec_fn=_term_with_parent)
         self._relay = threading.Thread(
             target=_relay, args=(self.dm.stdout, None if self.quiet else sys.stdout, "  ",
                                  self.lines), daemon=True)

@@ -264,6 +264,44 @@ def test_demo_signal_mid_flight_holds_and_writes_every_file(tmp_path, sig):
     assert "signal 2" not in ap_log                   # the Ctrl-C reached the demo only
 
 
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] == "Z"     # a zombie has exited
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_demo_killed_leaves_no_orphan_autopilot_or_daemon(tmp_path):
+    """SIGKILL cannot be handled: the demo's children (each in a process group of its own)
+    must still end, not fly on orphaned (one such autopilot ran for 49 min on this machine)."""
+    proc = subprocess.Popen([*SNAMD, "demo", "--world", "box", "--speed", "3", "--out",
+                             str(tmp_path / "demo")], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, env=ENV, start_new_session=True)
+    lines = _Lines(proc)
+    try:
+        lines.wait_for(r"state IDLE -> EXPLORATION", proc, 120.0)
+        children = [int(c) for c in
+                    Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()]
+        assert len(children) == 2, children              # the autopilot and the daemon
+        proc.kill()
+        proc.wait()
+        t_end = time.monotonic() + 15.0
+        while time.monotonic() < t_end and not all(_gone(c) for c in children):
+            time.sleep(0.1)
+        left = [c for c in children if not _gone(c)]
+    finally:
+        for c in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split() \
+                if proc.poll() is None else []:
+            os.kill(int(c), signal.SIGKILL)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    for c in left:
+        os.kill(c, signal.SIGKILL)
+    assert not left, f"children still running 15 s after the demo was killed: {left}"
+
+
 # ---------------------------------------------------------------------- the wind-up's map.png
 
 
