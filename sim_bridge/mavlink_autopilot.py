@@ -305,7 +305,8 @@ class SimMavlinkAutopilot:
     """
 
     def __init__(self, opts: AutopilotOptions):
-        from snamd.config import ConfigError, load_config
+        from snamd.config import ConfigError
+        from snamd.daemon_config import load_daemon_config
 
         from .autopilot import EmulatedAutopilot
         from .physics import XplorerSim
@@ -325,7 +326,9 @@ class SimMavlinkAutopilot:
             raise ValueError(f"odometry velocity frame: {opts.odometry_velocity_frame!r} "
                              "is not body_frd or local_ned")
         self.opts = opts
-        cfg = load_config(opts.config, opts.profile)
+        # the daemon's own file (its daemon: and arms: sections beside the core's), so the
+        # demo can hand both processes the one config the user wrote
+        cfg = load_daemon_config(opts.config, opts.profile).snam
         self.sim_cfg = load_sim_config(opts.sim_config)
         self.world = load_world(opts.world)
         self.veh = cfg.vehicle
@@ -1401,7 +1404,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
         prog="python -m sim_bridge.mavlink_autopilot",
         description="PX4-like simulated autopilot over MAVLink (UDP) with the planar physics.")
     p.add_argument("--world", default=d.world, help="bundled world name or YAML path")
-    p.add_argument("--config", default=None, help="snamd YAML config (vehicle section used)")
+    p.add_argument("--config", default=None,
+                   help="snamd YAML config, as snamd run reads it (vehicle section used)")
     p.add_argument("--profile", default=None, choices=("snamd", "thesis"))
     p.add_argument("--sim-config", default=None, help="simulator YAML (physics/autopilot/sensors)")
     p.add_argument("--seed", type=int, default=d.seed)

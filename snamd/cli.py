@@ -93,6 +93,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     stop = StopSignals().install()
     try:
         from sim_bridge.metrics import format_summary_table
+        from sim_bridge.sim_config import load_sim_config
         from sim_bridge.worlds import WorldError, load_world
     except ImportError as e:  # pragma: no cover - sim extra missing
         return _fail(f"the demo needs the 'sim' extra ({e}); pip install 'snamd[sim,viz]'")
@@ -105,6 +106,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         return _fail(f"--max-time: {args.max_time:g} is out of range [1, 86400] seconds")
     try:
         load_world(args.world)
+        load_sim_config(args.sim_config)
         if args.config:
             load_config_for_demo(args.config, args.profile)
     except (ConfigError, WorldError) as e:

@@ -204,11 +204,17 @@ class DemoRun:
             timeout_s = mission_s / self.speed + 120.0
         t_end = time.monotonic() + timeout_s
         forwarded = False
+        self.ap_exit: int | None = None
         try:
             while True:
                 if stop is not None and stop.signame is not None and not forwarded:
                     forwarded = True
                     self.dm.send_signal(signal.Signals[stop.signame])
+                if self.ap.poll() is not None and self.ap_exit is None:
+                    # the autopilot gave up (a bad file, a crash): the daemon would wait
+                    # for it for ever; stop it as a signal would and say why
+                    self.ap_exit = self.ap.returncode
+                    self.dm.send_signal(signal.SIGTERM)
                 try:
                     rc = self.dm.wait(timeout=min(0.1, max(0.0, t_end - time.monotonic())))
                     break
@@ -296,6 +302,11 @@ def run_demo(world_arg: str, out: Path, *, stop: StopSignals | None = None,
     if rc == 0 and stop is not None and stop.signame is not None and \
             not any("mission started" in line for line in run.lines):
         return None
+    if run.ap_exit is not None:
+        log = (run.simdir / "autopilot.log").read_text(errors="replace").splitlines()
+        tail = "\n".join(log[-5:])
+        raise RuntimeError(f"the simulated autopilot exited with code {run.ap_exit} before "
+                           f"the mission ended; its last lines:\n{tail}")
     if rc != 0:
         tail = "\n".join(run.lines[-15:])
         raise RuntimeError(f"the daemon exited with code {rc}; its last lines:\n{tail}")

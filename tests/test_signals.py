@@ -324,3 +324,19 @@ def test_map_png_draws_a_bounded_trajectory_with_every_state_change():
     assert [int(s) for s in thin[np.r_[True, np.diff(thin) != 0]]] == [1, 2, 3, 2, 4]
     short = np.array([1, 1, 2])
     assert list(plot_rows(short)) == [0, 1, 2]
+
+
+def test_demo_stops_its_daemon_when_the_autopilot_exits(tmp_path):
+    """The autopilot gone (a crash, a file it refuses): the demo stops the daemon at once
+    and says why, instead of the daemon waiting for a heartbeat for ever."""
+    from snamd.demo import DemoRun
+
+    run = DemoRun("box", tmp_path / "demo", speed=1.0, quiet=True)
+    run.ap_cmd = [sys.executable, "-c", "import sys; print('boom'); sys.exit(3)"]
+    t0 = time.monotonic()
+    run.start()
+    run.wait(timeout_s=60.0)
+    assert run.ap_exit == 3
+    assert time.monotonic() - t0 < 15.0
+    # its SIGTERM came while connecting (exit 0) or before its handlers were in (-15)
+    assert run.dm.returncode in (0, -signal.SIGTERM)

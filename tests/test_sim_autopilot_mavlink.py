@@ -932,3 +932,19 @@ def test_control_arm_garbage_sends_only_malformed_datagrams(make_sim):
         assert good_after > 5
     finally:
         rx.close()
+
+
+def test_sim_autopilot_reads_the_daemons_own_config_file(tmp_path: Path):
+    """``snamd demo --config FILE`` hands both processes the file the user wrote, daemon:
+    and arms: sections included; the autopilot takes its vehicle from it (it once refused
+    the daemon: section, exited, and the demo waited for it for ever)."""
+    cfg = tmp_path / "sim.yaml"
+    cfg.write_text("daemon:\n  odom_timeout_s: 0.5\narms:\n  source: udp\n"
+                   "vehicle:\n  mass_kg: 1.35\n")
+    ap = SimMavlinkAutopilot(AutopilotOptions(world="empty", speed=1.0, config=str(cfg),
+                                              target=("127.0.0.1", 9),
+                                              bind=("127.0.0.1", 0), arm_feed=None))
+    try:
+        assert ap.veh.mass_kg == pytest.approx(1.35)
+    finally:
+        ap.close()
