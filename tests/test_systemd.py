@@ -263,15 +263,18 @@ def _dockerfile_instructions() -> list[tuple[str, str]]:
 
 def test_dockerfile_runs_the_demo_as_snamd() -> None:
     ins = _dockerfile_instructions()
-    assert ins[0] == ("FROM", "python:3.11-slim")
+    # the base is a build argument (a stand-in where python:3.11-slim cannot be pulled)
+    assert ins[:2] == [("ARG", "BASE=python:3.11-slim"), ("FROM", "${BASE}")]
+    assert ("ENTRYPOINT", '["tini", "--"]') in ins      # PID 1 that forwards SIGTERM
     cmds = [a for i, a in ins if i == "CMD"]
     assert len(cmds) == 1
     assert json.loads(cmds[0]) == ["snamd", "demo", "--world", "box", "--out", "/data/box"]
     users = [a for i, a in ins if i == "USER"]
     assert users == ["snamd"]
     assert ("VOLUME", '["/data"]') in ins
-    assert any(i == "RUN" and "libusb-1.0-0" in a for i, a in ins)
-    assert any(i == "RUN" and "pip install" in a and "sim" in a and "viz" in a for i, a in ins)
+    assert not any(i == "RUN" and "libusb-1.0-0" in a for i, a in ins)   # Open3D's, not ours
+    assert any(i == "RUN" and "pip install" in a and "-c constraints.txt" in a and "sim" in a
+               and "viz" in a for i, a in ins)
     ignored = [ln.strip() for ln in (ROOT / ".dockerignore").read_text().splitlines()
                if ln.strip() and not ln.startswith("#")]
     for i, args in ins:
