@@ -229,6 +229,7 @@ class SnamFsm:
         # the safe point of a give-up: where a wall was last touched, and its normal (world)
         self.last_contact_xy: np.ndarray | None = None
         self.last_contact_cn_w = np.zeros(2)
+        self._speed_m_s = 0.0
         self._pending_end: EndReason | None = None
         self._return_origin = np.zeros(2)
         self._return_dir = np.array([1.0, 0.0])
@@ -384,6 +385,7 @@ class SnamFsm:
             self._finish(self._pending_end or EndReason.STUCK_GAVE_UP, inp.t_s, events, pos)
 
     RETURN_ARRIVED_M = 0.05
+    CONTACT_SPEED_MAX_M_S = 0.5       # 4x the traverse speed: faster is no sliding contact
     RETURN_TIME_FACTOR = 2.0
     RETURN_SETTLE_S = 5.0
 
@@ -446,6 +448,8 @@ class SnamFsm:
         in_contact_state = self.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
         if self.last_xy is not None and in_contact_state:
             self.travel_m += float(np.linalg.norm(pos - self.last_xy))
+        self._speed_m_s = 0.0 if self.last_xy is None or dt <= 0.0 else \
+            float(np.linalg.norm(pos - self.last_xy)) / dt
         self.last_xy = pos.copy()
 
         if self.state != State.DONE and self.t_start is not None \
@@ -595,7 +599,12 @@ class SnamFsm:
         f_n = -float(f @ AXES[self.cn])
         in_contact = f_n >= th.f_release_n
         self.lost_s = 0.0 if in_contact else self.lost_s + inp.dt_s
-        if in_contact:
+        # the give-up's safe point: a wall touched for sure, so a guard on it where the arm
+        # springs can say, at a sliding speed (a generated circle once flung the vehicle
+        # 2.5 m off at 3 m/s while the force estimate read 2.4 N and the arms, bent by the
+        # fling, said three guards touched)
+        if in_contact and self._speed_m_s <= self.CONTACT_SPEED_MAX_M_S and (
+                inp.guard_contact is None or bool(np.any(inp.guard_contact))):
             self.last_contact_xy = pos.copy()
             self.last_contact_cn_w = rot @ AXES[self.cn]
         settled = inp.t_s - self.t_state >= th.contact_settle_s

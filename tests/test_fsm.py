@@ -837,6 +837,32 @@ def test_snamd_give_up_returns_to_the_last_contact_standing_off(max_attempts):
         np.testing.assert_array_equal(out.setpoint_xy_m, pos)
 
 
+@pytest.mark.parametrize("gc", [None, FRONT], ids=["rigid", "arms"])
+def test_the_safe_point_is_a_sliding_contact_not_a_fling(gc):
+    """The give-up's safe point is where the wall was last touched at a sliding speed: a
+    vehicle flung along at 3 m/s while the estimate still reads a push (its own
+    acceleration) and the inertia-bent arms still say touching is not at a wall."""
+    d = Drive("snamd", pos=(0.0, 0.0), yaw=0.0)
+    d.to_traversal(gc=gc)
+    for _ in range(5):                                   # pressed on the wall, at rest
+        assert d.step(f=(-2.0, 0.0), gc=gc).state == State.TACTILE_TRAVERSAL
+    rest = d.pos.copy()
+    np.testing.assert_array_equal(d.fsm.last_contact_xy, rest)
+    np.testing.assert_allclose(d.fsm.last_contact_cn_w, [1.0, 0.0], atol=1e-12)
+    for k in range(1, 4):                                # flung: 0.06 m per 20 ms tick
+        d.step(f=(-2.0, 0.0), gc=gc, pos=rest + [-0.06 * k, 0.06 * k])
+    np.testing.assert_array_equal(d.fsm.last_contact_xy, rest)
+
+
+def test_no_guard_on_the_wall_is_no_safe_point():
+    d = Drive("snamd", pos=(0.0, 0.0), yaw=0.0)
+    d.to_traversal(gc=FRONT)
+    rest = d.pos.copy()
+    d.step(f=(-2.0, 0.0), gc=FRONT)
+    d.step(f=(-2.0, 0.0), gc=NONE, pos=rest + [0.0, 0.01])  # the estimate alone: not kept
+    np.testing.assert_array_equal(d.fsm.last_contact_xy, rest)
+
+
 def return_run(radius_m: float = 1.0, give_up: str = "return", block_at: float | None = None,
                yaw: float = 0.7):
     """Free space (a wall only where ``block_at`` says, as a distance back along the
