@@ -5,7 +5,7 @@ Each file is one tier (marker): ``unit`` (pure pieces, fakes, no flight), ``sim`
 loopback), ``e2e`` (the daemon and the sim autopilot as processes, real time) and
 ``faults`` (tests/faults). Every tier but ``unit`` is also ``slow``, so
 
-    pytest -m "not slow"      # the fast tier: pure pieces, in about a minute
+    pytest -m "not slow"      # the fast tier alone: the pure pieces
     pytest -m sim             # one tier
 
 and plain ``pytest`` (CI) runs everything. Files that carry their own infrastructure
