@@ -231,10 +231,7 @@ class SnamFsm:
         self.last_contact_cn_w = np.zeros(2)
         self._speed_m_s = 0.0
         self._pending_end: EndReason | None = None
-        self._return_origin = np.zeros(2)
-        self._return_dir = np.array([1.0, 0.0])
         self._return_len_m = 0.0
-        self._return_s = 0.0
         self._return_deadline_s = 0.0
         self.travel_m = 0.0
         self.last_xy: np.ndarray | None = None
@@ -343,13 +340,14 @@ class SnamFsm:
             target = self.last_contact_xy - self.ms.recover_backoff_m * self.last_contact_cn_w
         else:
             target = self.start_xy.copy()
+        # the way back is a line flown as Exploration flies its own (_line_carrot)
         to = target - pos
         self._pending_end = reason
-        self._return_origin = pos.copy()
+        self.line_origin = pos.copy()
         self._return_len_m = float(np.linalg.norm(to))
-        self._return_dir = to / self._return_len_m if self._return_len_m > 1e-9 \
+        self.line_dir = to / self._return_len_m if self._return_len_m > 1e-9 \
             else np.array([1.0, 0.0])
-        self._return_s = 0.0
+        self.carrot_s = 0.0
         self._return_deadline_s = t + self.RETURN_TIME_FACTOR * self._return_len_m / \
             self.ctl.explore_speed_m_s + self.RETURN_SETTLE_S
         events.append(f"giving up ({why}): back to ({target[0]:.3f}, {target[1]:.3f})")
@@ -365,16 +363,10 @@ class SnamFsm:
         contact starts with the wall it leaves pressing the vehicle *along* it.
         """
         th = self.th
-        s_proj = float((pos - self._return_origin) @ self._return_dir)
-        self._return_s = min(self._return_s + self.ctl.explore_speed_m_s * inp.dt_s,
-                             s_proj + th.d_step_m, self._return_len_m)
-        self._return_s = max(self._return_s, min(s_proj, self._return_len_m))
-        self.sp_xy = self._return_origin + self._return_s * self._return_dir
-        if self._return_s < self._return_len_m:
-            self.vel_ff = self.ctl.explore_speed_m_s * self._return_dir
-        end = self._return_origin + self._return_len_m * self._return_dir
+        self._line_carrot(pos, inp.dt_s, self._return_len_m)
+        end = self.line_origin + self._return_len_m * self.line_dir
         why = None
-        if float((rot @ f) @ self._return_dir) < -th.f_contact_n:
+        if float((rot @ f) @ self.line_dir) < -th.f_contact_n:
             why = "touched something on the way back: holding here"
         elif float(np.linalg.norm(pos - end)) < self.RETURN_ARRIVED_M:
             why = "back at the safe point"
@@ -383,6 +375,18 @@ class SnamFsm:
         if why is not None:
             events.append(why)
             self._finish(self._pending_end or EndReason.STUCK_GAVE_UP, inp.t_s, events, pos)
+
+    def _line_carrot(self, pos: np.ndarray, dt: float, length_m: float = math.inf) -> None:
+        """The setpoint on the line (``line_origin``, ``line_dir``): a carrot moving at the
+        exploration speed, never more than d_step ahead of the vehicle nor behind it, nor
+        past ``length_m``; with the speed as velocity feed-forward until it gets there."""
+        speed = self.ctl.explore_speed_m_s
+        s_proj = float((pos - self.line_origin) @ self.line_dir)
+        self.carrot_s = min(self.carrot_s + speed * dt, s_proj + self.th.d_step_m, length_m)
+        self.carrot_s = max(self.carrot_s, min(s_proj, length_m))
+        self.sp_xy = self.line_origin + self.carrot_s * self.line_dir
+        if self.carrot_s < length_m:
+            self.vel_ff = speed * self.line_dir
 
     RETURN_ARRIVED_M = 0.05
     CONTACT_SPEED_MAX_M_S = 0.5       # 4x the traverse speed: faster is no sliding contact
@@ -477,16 +481,11 @@ class SnamFsm:
                 self._give_up(EndReason.NOTHING_FOUND, inp.t_s, events, pos,
                               f"nothing touched within {self.ms.search_radius_m:g} m")
             else:
-                s_proj = float((pos - self.line_origin) @ self.line_dir)
                 if self.frontier_advance:
-                    s = s_proj + th.d_step_m
+                    s_proj = float((pos - self.line_origin) @ self.line_dir)
+                    self.sp_xy = self.line_origin + (s_proj + th.d_step_m) * self.line_dir
                 else:
-                    self.carrot_s = min(self.carrot_s + self.ctl.explore_speed_m_s * dt,
-                                        s_proj + th.d_step_m)
-                    self.carrot_s = max(self.carrot_s, s_proj)
-                    s = self.carrot_s
-                    self.vel_ff = self.ctl.explore_speed_m_s * self.line_dir
-                self.sp_xy = self.line_origin + s * self.line_dir
+                    self._line_carrot(pos, dt)
                 self.yaw_sp = yaw_des
 
         elif st == State.TACTILE_TRAVERSAL:
