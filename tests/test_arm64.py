@@ -405,6 +405,14 @@ RETRY = re.compile(r"ERROR\s+snamd\.daemon: cannot open MAVLink connection "
                    r"'serial:///dev/ttyAMA0:921600': .*; retrying$")
 
 
+def _stopped_cleanly(d: Daemon, rc: int, took_s: float, phase: str) -> None:
+    """As documented: SIGTERM ends the daemon with exit 0 within 2 s, no traceback."""
+    assert not any("Traceback" in x for x in d.lines), d.log()
+    assert rc == 0, f"exit {rc} after SIGTERM:\n{d.log()}"
+    assert took_s <= 2.0, f"{phase}: SIGTERM took {took_s:.1f} s:\n{d.log()}"
+    _say(f"{phase}: SIGTERM -> exit 0 in {took_s:.2f} s (emulated)")
+
+
 def test_run_without_the_serial_port_retries_with_one_line_then_stops_on_sigterm(rootfs):
     """The shipped config on a machine without /dev/ttyAMA0: a one-line error, retried every
     2 s (docs: the unit's start waits for PX4); SIGTERM while retrying -> exit 0 within 2 s."""
@@ -419,10 +427,7 @@ def test_run_without_the_serial_port_retries_with_one_line_then_stops_on_sigterm
         rc, took_s = d.sigterm(15)
     finally:
         d.kill()
-    assert not any("Traceback" in x for x in d.lines), d.log()
-    assert rc == 0, f"exit {rc} after SIGTERM:\n{d.log()}"
-    assert took_s <= 2.0, f"SIGTERM took {took_s:.1f} s"
-    _say(f"serial missing: SIGTERM -> exit 0 in {took_s:.2f} s (emulated)")
+    _stopped_cleanly(d, rc, took_s, "serial missing")
 
 
 def test_run_waiting_for_px4_on_udp_binds_and_stops_on_sigterm(rootfs):
@@ -440,7 +445,4 @@ def test_run_waiting_for_px4_on_udp_binds_and_stops_on_sigterm(rootfs):
         rc, took_s = d.sigterm(40)
     finally:
         d.kill()
-    assert not any("Traceback" in x for x in d.lines), d.log()
-    assert rc == 0, f"exit {rc} after SIGTERM:\n{d.log()}"
-    assert took_s <= 2.0, f"SIGTERM while waiting for PX4 took {took_s:.1f} s:\n{d.log()}"
-    _say(f"udp wait: SIGTERM -> exit 0 in {took_s:.2f} s (emulated)")
+    _stopped_cleanly(d, rc, took_s, "udp wait")
