@@ -458,6 +458,25 @@ class MavlinkLink:
             log.error("hold command (from the stall guard) failed: %s", e)
             return False
 
+    async def stop_offboard(self) -> None:
+        """Leave offboard: MAVSDK stops re-sending the setpoint and PX4 switches to Hold;
+        LinkError if it is refused (the caller then commands Hold)."""
+        try:
+            await self.offboard.stop()
+        except Exception as e:
+            raise LinkError(str(e)) from None
+
+    def stop_offboard_blocking(self) -> bool:
+        """:meth:`stop_offboard` from a plain thread (the stall guard), MAVSDK's synchronous
+        call; False if it failed or there is no connection yet."""
+        if self.offboard is None:
+            return False
+        try:
+            self.offboard._plugin.stop()
+            return True
+        except Exception:
+            return False
+
     def _release(self) -> None:
         """Destroy the Mavsdk instance (a failed connect must not keep its port open)."""
         if self._mavsdk is not None:
