@@ -63,10 +63,10 @@ from .config import config_to_dict
 from .core import Core
 from .daemon_config import DaemonFileConfig
 from .frames import wrap_2pi, yaw_from_quat
+from .mailbox import Mailbox
 from .map_writer import MapWriteError, PlyMapWriter
 from .mavlink_io import Landed, LinkError, MavlinkLink, Mode, SampleClock, StallGuard
 from .mission_log import TrajectoryLog, import_plotting, write_metrics, write_plot
-from .recorder import Mailbox
 from .safety import OdometryWatch, SetpointGuard, tilt_exceeded
 from .types import ArmAngles, EndReason, Setpoint, State
 

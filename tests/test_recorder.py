@@ -21,7 +21,6 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from snamd import recorder as recorder_mod
 from snamd.config import load_config
 from snamd.recorder import (
     EventRecord,
@@ -34,6 +33,7 @@ from snamd.recorder import (
     dumps,
     read_recording,
 )
+from snamd.recorder import writer as recorder_mod
 from snamd.types import ArmAngles, EndReason, Odometry, Setpoint, State, StepOutput, WrenchEstimate
 
 REPO = Path(__file__).resolve().parents[1]

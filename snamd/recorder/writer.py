@@ -1,0 +1,569 @@
+"""The flight recorder: every core call of a mission into an MCAP file, never blocking.
+
+The messages and their schemas are :mod:`snamd.recorder.codec`'s; this module owns the file.
+
+Crash safety
+------------
+Records are buffered in memory and, at least every ``flush_interval_s``, the open chunk is
+closed, appended to the file and fsynced (like snamd/map_writer.py): a SIGKILL or power cut
+loses at most the last interval. The header, schemas, channels and meta are written to a
+temporary file, fsynced and renamed, so the path never holds a file without its meta. A
+file without its footer (a crash) is read to its last complete chunk by
+:func:`snamd.recorder.read_recording` with mcap's streaming reader. A write error (disk
+full) stops the recording, truncates the file back to its last complete chunk and is reported once
+(``stats``, :meth:`FlightRecorder.drain_events`, the log); the flight goes on. Near
+``max_bytes`` a final event ``recording truncated: size limit N reached`` is written and
+recording stops; the closed file stays within ``max_bytes``.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import datetime
+import errno as errno_mod
+import json
+import logging
+import math
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from ..config import SnamConfig, config_to_dict
+from ..mailbox import Mailbox
+from ..map_writer import fsync_dir
+from ..types import ArmAngles, EndReason, Odometry, StepOutput
+from .codec import (
+    FORMAT,
+    FORMAT_VERSION,
+    MCAP_PROFILE,
+    RECORDING_NAME,
+    SCHEMAS,
+    T_ARMS,
+    T_CONTROL,
+    T_EVENTS,
+    T_META,
+    T_ODOM,
+    T_STEP,
+    TOPICS,
+    RecorderError,
+    dumps,
+    encode_arm_angles,
+    encode_meta,
+    encode_odometry,
+    encode_step,
+)
+
+log = logging.getLogger(__name__)
+
+_MIN_MAX_BYTES = 64 * 1024
+_QUEUE_SIZE = 4096                      # ~80 s of 50 Hz ticks behind a stalled disk
+
+
+def _snamd_version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("snamd")
+    except Exception:  # pragma: no cover - not installed as a package
+        return "unknown"
+
+
+# --------------------------------------------------------------------------- writer
+
+
+class _Sink:
+    """What mcap's Writer writes into: memory until ``commit`` appends it and fsyncs.
+
+    A commit always ends on a record boundary (the Writer writes whole records), so the
+    committed file is a valid, footer-less MCAP prefix at every instant.
+    """
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.committed = 0
+        self.pending = bytearray()
+
+    def write(self, data: bytes) -> int:
+        self.pending += data
+        return len(data)
+
+    def tell(self) -> int:
+        return self.committed + len(self.pending)
+
+    def flush(self) -> None:
+        """The Writer's stream flush: durability is ``commit``'s job."""
+
+    def commit(self) -> int:
+        if not self.pending:
+            return 0
+        view = memoryview(bytes(self.pending))
+        off = self.committed
+        while view:
+            n = os.pwrite(self.fd, view, off)
+            if n <= 0:  # pragma: no cover - POSIX raises instead
+                raise OSError(errno_mod.EIO, "pwrite wrote nothing")
+            view = view[n:]
+            off += n
+        os.fsync(self.fd)
+        n = len(self.pending)
+        self.committed += n
+        self.pending.clear()
+        return n
+
+
+_CLOSE = ("close",)
+
+
+class FlightRecorder:
+    """Records every core call of a mission into ``path`` (MCAP; see the module docstring).
+
+    ``record_*`` never block and never raise: with ``threaded`` they enqueue a tuple for a
+    writer thread (a full queue drops the record, counts it and says so once in the file
+    and the log); without, they serialise inline (the lock-step simulator: no real-time
+    loop to protect, and no record may be dropped). The objects passed are serialised
+    later, so they must not be mutated afterwards (the core's outputs never are; flushed
+    points are copied). The constructor raises :class:`RecorderError` if the file cannot be
+    created (ValueError for bad arguments).
+    """
+
+    def __init__(self, path: Path, cfg: SnamConfig, *, source: str, meta: dict | None = None,
+                 max_bytes: int = 512 * 2**20, flush_interval_s: float = 0.5,
+                 threaded: bool = True, queue_size: int = _QUEUE_SIZE,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if not flush_interval_s > 0:
+            raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
+        if max_bytes < _MIN_MAX_BYTES:
+            raise ValueError(f"max_bytes must be at least {_MIN_MAX_BYTES}, got {max_bytes}")
+        self.path = Path(path)
+        self._max_bytes = int(max_bytes)
+        self._interval = float(flush_interval_s)
+        self._clock = clock
+        self._threaded = threaded
+        self._events: collections.deque[str] = collections.deque()
+        self._lock = threading.Lock()
+        self._closed = False
+        self._after_close = 0
+        # writer-side state (the writer thread only, after the constructor)
+        self._seq = dict.fromkeys(TOPICS, 0)
+        self._last_body: dict[str, bytes] = {}
+        self._last_t_ns = 0
+        self._n_msgs = 0
+        self._n_steps = 0
+        self._durable_msgs = 0
+        self._durable_steps = 0
+        self._chunk_est = 0          # bytes (uncompressed) added since the last commit
+        self._n_chunks = 0
+        self._dropped = 0            # caller side: queue full
+        self._dropped_reported = 0
+        self._not_recorded = 0       # after the size limit or an error
+        self._bad_records = 0
+        self._stopped: str | None = None   # "size" or "error"
+        self._error: str | None = None
+        self._failed = False
+        self._finished = False
+
+        self._fd = self._create(cfg, source, meta or {})
+        self._last_flush = clock()
+        self._q: Mailbox | None = None
+        self._thread: threading.Thread | None = None
+        if threaded:
+            self._q = Mailbox(queue_size)
+            self._thread = threading.Thread(target=self._run, name="snamd-recorder",
+                                            daemon=True)
+            self._thread.start()
+
+    # -- creation -----------------------------------------------------------------------
+
+    def _create(self, cfg: SnamConfig, source: str, extra: dict) -> int:
+        directory = self.path.parent
+        if not directory.is_dir():
+            raise RecorderError(errno_mod.ENOENT, f"cannot create recording {self.path}: "
+                                f"directory {directory} does not exist")
+        tmp = directory / f".{self.path.name}.{os.getpid()}.tmp"
+        fd = -1
+        try:
+            fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0),
+                         0o644)
+            self._sink = _Sink(fd)
+            self._writer = Writer(self._sink, compression=CompressionType.ZSTD)
+            self._writer.start(profile=MCAP_PROFILE, library=f"snamd/{_snamd_version()}")
+            self._chan: dict[str, int] = {}
+            schema_bytes = 0
+            for topic, (name, schema) in SCHEMAS.items():
+                data = json.dumps(schema, separators=(",", ":")).encode()
+                schema_bytes += len(data) + len(name) + 64
+                sid = self._writer.register_schema(name, "jsonschema", data)
+                self._chan[topic] = self._writer.register_channel(topic, "json", sid)
+            # footer-side reserve: repeated schemas and channels, statistics, summary
+            # offsets, footer, plus the final truncation event; chunk indexes are added per
+            # chunk in _reserve()
+            self._reserve_base = schema_bytes + 64 * len(SCHEMAS) + 2048
+            now = time.time()
+            meta = dict(extra)
+            meta.update({
+                "format": FORMAT, "format_version": FORMAT_VERSION,
+                "snamd_version": _snamd_version(), "source": source,
+                "profile": cfg.profile, "config": config_to_dict(cfg),
+                "world": extra.get("world"),
+                "start_wall_time_unix_s": now,
+                "start_wall_time_iso": datetime.datetime.fromtimestamp(
+                    now, datetime.UTC).isoformat(),
+            })
+            self._add(T_META, 0, encode_meta(meta))
+            self._writer.flush()
+            self._n_chunks += 1
+            self._sink.commit()
+            self._chunk_est = 0
+            self._durable_msgs = self._n_msgs
+            if self._sink.committed + self._reserve() > self._max_bytes:
+                raise ValueError(f"max_bytes {self._max_bytes} is too small for the meta record "
+                                 f"({self._sink.committed} bytes)")
+            os.replace(tmp, self.path)
+            fsync_dir(directory)
+        except OSError as e:
+            if fd >= 0:
+                os.close(fd)
+            tmp.unlink(missing_ok=True)
+            raise RecorderError(e.errno, f"cannot create recording {self.path}: "
+                                f"{e.strerror or e}") from e
+        except ValueError:
+            if fd >= 0:
+                os.close(fd)
+            tmp.unlink(missing_ok=True)
+            raise
+        return fd
+
+    # -- the caller's API ----------------------------------------------------------------
+
+    def record_step(self, t_s: float, odom: Odometry, arms: ArmAngles | None, armed: bool,
+                    res: StepOutput) -> None:
+        self._submit(("step", t_s, odom, arms, armed, res))
+
+    def record(self, t_s: float, odom: Odometry, arms: ArmAngles | None,
+               res: StepOutput) -> None:
+        """The run_sim hook: a step of an armed vehicle."""
+        self._submit(("step", t_s, odom, arms, True, res))
+
+    def record_stop(self, t_s: float, reason: EndReason) -> None:
+        self._submit(("stop", t_s, reason))
+
+    def record_flush(self, t_s: float, points: np.ndarray) -> None:
+        try:
+            pts = np.array(points, dtype=np.float64, copy=True).reshape(-1, 3)
+        except (TypeError, ValueError) as e:
+            self._bad(("flush",), e)
+            return
+        self._submit(("flush", t_s, pts))
+
+    def record_event(self, t_s: float, kind: str, text: str) -> None:
+        self._submit(("event", t_s, str(kind), str(text)))
+
+    def drain_events(self) -> list[str]:
+        """One-line reports of the recorder (errors, drops, size limit) since the last call."""
+        out = []
+        while True:
+            try:
+                out.append(self._events.popleft())
+            except IndexError:
+                return out
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        return {
+            "path": str(self.path),
+            "messages": self._n_msgs,
+            "steps": self._n_steps,
+            "messages_durable": self._durable_msgs,
+            "steps_durable": self._durable_steps,
+            "bytes": self._sink.committed,
+            "dropped": self._dropped,
+            "not_recorded": self._not_recorded + self._after_close,
+            "bad_records": self._bad_records,
+            "truncated": self._stopped == "size",
+            "error": self._error,
+            "closed": self._closed,
+        }
+
+    def close(self) -> None:
+        """Write the rest and the MCAP footer (summary, indexes); idempotent, never raises."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        if self._thread is not None and self._q is not None:
+            while self._thread.is_alive():   # waits only while the writer drains the queue
+                try:
+                    self._q.put(_CLOSE, timeout=0.5)
+                    break
+                except queue.Full:
+                    continue
+            self._thread.join()
+        if not self._finished:                # inline, or the writer thread died
+            try:
+                self._finish()
+            except Exception as e:  # pragma: no cover - _finish handles OSError itself
+                self._internal_error(e)
+                with contextlib.suppress(OSError):
+                    os.close(self._sink.fd)
+
+    def __enter__(self) -> FlightRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- internals: the caller's side ------------------------------------------------------
+
+    def _submit(self, item: tuple) -> None:
+        if self._closed:
+            self._after_close += 1
+            if self._after_close == 1:
+                log.warning("recorder %s: %s after close, ignored", self.path, item[0])
+            return
+        if self._q is None:
+            self._write_one(item, 0)
+            return
+        try:
+            # the drop count travels with the item: the writer marks the gap where it is
+            self._q.put_nowait((self._dropped, item))
+        except queue.Full:
+            self._dropped += 1
+            if self._dropped == 1 or self._dropped == self._dropped_reported + 1:
+                self._report(f"recorder {self.path}: queue full, dropping records "
+                             "(replay of this flight will not be exact)", warn=True)
+
+    def _report(self, msg: str, warn: bool = False) -> None:
+        self._events.append(msg)
+        (log.warning if warn else log.error)(msg)
+
+    # -- internals: the writer's side ------------------------------------------------------
+
+    def _run(self) -> None:
+        """The writer thread: queue entries are (drops before this item, item)."""
+        assert self._q is not None
+        while True:
+            timeout = max(0.0, self._last_flush + self._interval - self._clock())
+            try:
+                item = self._q.get(timeout=timeout if self._stopped is None else None)
+            except queue.Empty:
+                item = None
+            if item is _CLOSE:
+                self._finish()
+                return
+            if item is None:
+                self._write_one(None, 0)
+            else:
+                self._write_one(item[1], item[0])
+
+    def _write_one(self, item: tuple | None, dropped_before: int) -> None:
+        """Process one item and flush when due; nothing escapes (a bug must not kill the
+        writer thread, whose queue would then fill, nor raise into the caller's loop)."""
+        try:
+            if item is not None:
+                self._process(item, dropped_before)
+            self._maybe_flush()
+        except Exception as e:
+            self._internal_error(e)
+
+    def _internal_error(self, e: Exception) -> None:
+        if self._stopped is None:
+            self._stopped = "error"
+            self._failed = True
+            self._error = f"{type(e).__name__}: {e}"
+            self._report(f"recorder {self.path}: internal error ({self._error}); "
+                         "recording stopped")
+
+    def _maybe_flush(self) -> None:
+        if self._stopped is None and self._clock() - self._last_flush >= self._interval:
+            self._flush()
+
+    def _flush(self) -> None:
+        self._last_flush = self._clock()
+        if self._failed:
+            return
+        try:
+            if self._chunk_est:
+                self._n_chunks += 1
+            self._writer.flush()
+            self._sink.commit()
+        except OSError as e:
+            self._fail(e)
+            return
+        self._chunk_est = 0
+        self._durable_msgs = self._n_msgs
+        self._durable_steps = self._n_steps
+
+    def _fail(self, e: OSError) -> None:
+        self._failed = True
+        self._stopped = "error"
+        with contextlib.suppress(OSError):  # drop the partial append: valid to the last chunk
+            os.ftruncate(self._sink.fd, self._sink.committed)
+        self._sink.pending.clear()
+        name = errno_mod.errorcode.get(e.errno or 0, "error")
+        self._error = f"{name}: {e.strerror or e}"
+        self._report(f"recorder {self.path}: write failed ({self._error}); recording stopped, "
+                     f"file valid with {self._durable_msgs} messages")
+
+    def _finish(self) -> None:
+        self._finished = True
+        if self._q is not None:  # anything still queued behind the close request
+            while True:
+                try:
+                    item = self._q.get_nowait()
+                except queue.Empty:
+                    break
+                if item is not _CLOSE:
+                    self._process(item[1], item[0])
+        if self._stopped is None:          # drops just before the end are marked too
+            self._note_drops(self._dropped, self._last_t_ns / 1e9)
+        try:
+            if not self._failed:
+                self._flush()  # the last chunk first: durable even if the footer fails
+            if not self._failed:
+                try:
+                    self._writer.finish()
+                    self._sink.commit()
+                    self._durable_msgs = self._n_msgs
+                    self._durable_steps = self._n_steps
+                except OSError as e:
+                    self._fail(e)
+        finally:
+            with contextlib.suppress(OSError):
+                os.close(self._sink.fd)
+
+    def _reserve(self) -> int:
+        """Bytes kept free for the footer side and a final event (chunk indexes grow)."""
+        return self._reserve_base + (self._n_chunks + 2) * (120 + 12 * len(SCHEMAS))
+
+    def _t_ns(self, t_s: Any) -> int:
+        try:
+            t = float(t_s)
+        except (TypeError, ValueError):
+            return self._last_t_ns
+        if not math.isfinite(t):
+            return self._last_t_ns
+        self._last_t_ns = min(max(0, round(t * 1e9)), 2**63 - 1)
+        return self._last_t_ns
+
+    def _add(self, topic: str, t_ns: int, data: bytes) -> None:
+        self._writer.add_message(self._chan[topic], log_time=t_ns, data=data,
+                                 publish_time=t_ns, sequence=self._n_msgs & 0xFFFFFFFF)
+        self._n_msgs += 1
+        self._chunk_est += len(data) + 31 + 16   # record framing + message index entry
+
+    def _fits(self, n_bytes: int) -> bool:
+        size = self._sink.tell() + self._chunk_est + n_bytes
+        return size + self._reserve() <= self._max_bytes
+
+    def _body(self, topic: str, fields: dict[str, Any]) -> bytes:
+        """The message with its per-topic seq; the seq itself is the next one."""
+        self._seq[topic] += 1
+        fields["seq"] = self._seq[topic]
+        return dumps(fields)
+
+    def _input_seq(self, topic: str, fields: dict[str, Any],
+                   out: list[tuple[str, bytes]]) -> int:
+        """Seq of this input: the last one's if identical (JSON-equal), else a new message."""
+        body = dumps(fields)
+        if self._last_body.get(topic) == body:
+            return self._seq[topic]
+        self._last_body[topic] = body
+        self._seq[topic] += 1
+        out.append((topic, b'{"seq":%d,' % self._seq[topic] + body[1:]))
+        return self._seq[topic]
+
+    def _process(self, item: tuple, dropped_before: int = 0) -> None:
+        if self._stopped is not None:
+            self._not_recorded += 1
+            return
+        try:
+            self._note_drops(dropped_before, item[1])
+            kind = item[0]
+            if kind == "step":
+                if self._emit(*self._encode_step(*item[1:])):
+                    self._n_steps += 1
+            elif kind == "stop":
+                _, t, reason = item
+                rv = reason.value if isinstance(reason, EndReason) else str(reason)
+                self._emit([(T_CONTROL, self._body(T_CONTROL, {
+                    "t_s": t, "op": "stop", "reason": rv, "points": None}))], self._t_ns(t))
+            elif kind == "flush":
+                _, t, pts = item
+                self._emit([(T_CONTROL, self._body(T_CONTROL, {
+                    "t_s": t, "op": "flush", "reason": None, "points": pts}))], self._t_ns(t))
+            elif kind == "event":
+                _, t, k, text = item
+                self._emit([(T_EVENTS, self._body(T_EVENTS, {"t_s": t, "kind": k,
+                                                             "text": text}))], self._t_ns(t))
+        except (TypeError, ValueError, AttributeError, OverflowError) as e:
+            self._bad(item, e)  # a value the encoder cannot write: skip it, say so once
+
+    def _bad(self, item: tuple, e: Exception) -> None:
+        self._bad_records += 1
+        if self._bad_records == 1:
+            self._report(f"recorder {self.path}: cannot record a {item[0]} "
+                         f"({type(e).__name__}: {e}); skipped", warn=True)
+
+    def _note_drops(self, dropped_before: int, t_s: Any) -> None:
+        """An event where records are missing, so replay can tell it is not exact."""
+        if dropped_before <= self._dropped_reported:
+            return
+        n = dropped_before - self._dropped_reported
+        self._dropped_reported = dropped_before
+        self._emit([(T_EVENTS, self._body(T_EVENTS, {
+            "t_s": t_s, "kind": "recorder",
+            "text": f"{n} records dropped (queue full) before t={float(t_s):.3f} s"}))],
+            self._t_ns(t_s))
+
+    def _encode_step(self, t_s: float, odom: Odometry, arms: ArmAngles | None, armed: bool,
+                     res: StepOutput) -> tuple[list[tuple[str, bytes]], int]:
+        t_ns = self._t_ns(t_s)
+        msgs: list[tuple[str, bytes]] = []
+        odom_seq = self._input_seq(T_ODOM, encode_odometry(odom), msgs)
+        arms_seq = None if arms is None else self._input_seq(
+            T_ARMS, encode_arm_angles(arms), msgs)
+        msgs.append((T_STEP, self._body(T_STEP, encode_step(t_s, armed, odom_seq, arms_seq,
+                                                            res))))
+        return msgs, t_ns
+
+    def _emit(self, msgs: list[tuple[str, bytes]], t_ns: int) -> bool:
+        if not self._fits(sum(len(d) + 47 for _, d in msgs)):
+            self._truncate(t_ns)
+            return False
+        for topic, data in msgs:
+            self._add(topic, t_ns, data)
+        return True
+
+    def _truncate(self, t_ns: int) -> None:
+        """Size limit: one last event, a flush, then nothing more (the flight goes on)."""
+        self._not_recorded += 1
+        text = f"recording truncated: size limit {self._max_bytes} reached"
+        self._add(T_EVENTS, t_ns, self._body(T_EVENTS, {
+            "t_s": t_ns / 1e9, "kind": "recorder", "text": text}))
+        self._flush()
+        if self._stopped is None:
+            self._stopped = "size"
+            self._report(f"recorder {self.path}: {text}; not recording the rest of the flight",
+                         warn=True)
+
+
+def sim_recorder_factory(world: Any = None, seed: int | None = None, *, source: str = "sim",
+                         name: str = RECORDING_NAME, **kwargs: Any
+                         ) -> Callable[[Path, SnamConfig], FlightRecorder]:
+    """run_sim's ``recorder_factory``: ``out/recording.mcap``, inline (lock-step: no drops)."""
+    meta = {"world": getattr(world, "name", None),
+            "world_source": getattr(world, "source", None) or None, "seed": seed}
+    kwargs.setdefault("threaded", False)
+
+    def factory(out_dir: Path, cfg: SnamConfig) -> FlightRecorder:
+        return FlightRecorder(Path(out_dir) / name, cfg, source=source, meta=meta, **kwargs)
+
+    return factory
+
