@@ -30,7 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from snamd.demo import DemoRun  # noqa: E402
+from sim_bridge.demo import DemoRun  # noqa: E402
 
 
 def timer_baseline(seconds: float = 20.0, period_s: float = 0.02) -> dict[str, float]:

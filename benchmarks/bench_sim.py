@@ -1,6 +1,6 @@
 """Real-time factor of the full lock-step stack on the box world, for the whole mission.
 
-One ``snamd.sim_runner.run_sim`` call, as ``snamd sim --world box`` flies it: the 1 s
+One ``sim_bridge.mission.run_sim`` call, as ``snamd sim --world box`` flies it: the 1 s
 calibration hover, then physics (MuJoCo, 2 ms) + emulated autopilot + sensors + Core.step
 (wrench estimation, state machine, control, mapping) at 50 Hz + the writers (map.ply,
 trajectory.csv), to loop closure (or the time limit), then the ground-truth metrics and
@@ -37,13 +37,13 @@ from pathlib import Path
 from typing import Any
 
 import sim_bridge.autopilot
-import sim_bridge.metrics
+import sim_bridge.mission
 import sim_bridge.physics
+import sim_bridge.plant
 import sim_bridge.sensors
 import snamd.core
 import snamd.map_writer
 import snamd.mission_log
-import snamd.sim_runner
 import snamd.wrench  # noqa: F401  - imported up front: filterpy/scipy take ~1 s to import
 from sim_bridge.worlds import load_world
 from snamd.config import load_config
@@ -97,13 +97,12 @@ def fly(world, cfg, seed: int, png: bool, out_dir: Path,
         extra: list[tuple[Any, str, str, bool]]) -> tuple[Any, float, Timers]:
     timers = Timers()
     targets = [(snamd.core.Core, "step", "Core.step", True),
-               # run_sim imports it at call time from the module
-               (sim_bridge.metrics, "compute_mission_metrics", "metrics", False),
-               (snamd.sim_runner, "write_plot", "map.png", False), *extra]
+               (sim_bridge.mission, "compute_mission_metrics", "metrics", False),
+               (sim_bridge.mission, "write_plot", "map.png", False), *extra]
     with patched(targets, timers):
         t0 = time.perf_counter()
-        res = snamd.sim_runner.run_sim(world, cfg, out_dir, seed=seed, write_png=png,
-                                       calibration_s=CALIBRATION_S)
+        res = sim_bridge.mission.run_sim(world, cfg, out_dir, seed=seed, write_png=png,
+                                         calibration_s=CALIBRATION_S)
         wall = time.perf_counter() - t0
     return res, wall, timers
 
@@ -156,8 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                 (sim_bridge.physics.XplorerSim, "step", "physics step", False),
                 (sim_bridge.physics.XplorerSim, "state", "physics state()", False),
                 (sim_bridge.autopilot.EmulatedAutopilot, "update", "autopilot", False),
-                (sim_bridge.autopilot.EmulatedAutopilot, "attitude_quaternion",
-                 "autopilot", False),
+                (sim_bridge.plant, "attitude_quaternion", "autopilot", False),
                 (sim_bridge.sensors.Sensors, "odometry", "sensors", False),
                 (sim_bridge.sensors.Sensors, "arm_angles", "sensors", False),
                 (snamd.map_writer.PlyMapWriter, "add_points", "writers", False),

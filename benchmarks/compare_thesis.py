@@ -64,9 +64,9 @@ COLUMNS = ("world", "profile", "end reason", "loop closed", "flight time [s]", "
 def fly(job: tuple[str, str, int, float | None, str]) -> dict[str, Any]:
     """One mission (in a worker); returns the row's figures."""
     world_name, profile, seed, max_time_s, out_root = job
+    from sim_bridge.mission import run_sim
     from sim_bridge.worlds import load_world
     from snamd.config import load_config
-    from snamd.sim_runner import run_sim
     from snamd.types import State
 
     t0 = time.perf_counter()

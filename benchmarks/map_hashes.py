@@ -2,7 +2,7 @@
 
 A change that means to keep behaviour (issue 10's redesign) must leave these hashes as they
 are; a change that means to alter the navigation shows exactly which missions it altered.
-Each mission is flown in lock-step (snamd.sim_runner.run_sim) to its own end, without the
+Each mission is flown in lock-step (sim_bridge.mission.run_sim) to its own end, without the
 recording or the picture, so only the map is compared.
 
 Usage: .venv/bin/python benchmarks/map_hashes.py [--seeds 0,1] [--out FILE]
@@ -19,9 +19,9 @@ import sys
 import tempfile
 from pathlib import Path
 
+from sim_bridge.mission import run_sim
 from sim_bridge.worlds import bundled_worlds, load_world
 from snamd.config import load_config
-from snamd.sim_runner import run_sim
 
 PROFILES = ("snamd", "thesis")
 EMPTY_TIME_S = 30.0

@@ -1,6 +1,6 @@
 """Suite benchmark: generated worlds (sim_bridge.worldgen) flown in lock-step, one table.
 
-Every family x world seed x sim seed is one ``snamd.sim_runner.run_sim`` mission (as
+Every family x world seed x sim seed is one ``sim_bridge.mission.run_sim`` mission (as
 ``snamd sim`` flies it; no recording, no map.png), in a pool of ``--jobs`` processes.
 World seeds are ``--world-seed0`` .. ``+ --worlds - 1``; sim seeds (sensor noise) are
 ``0 .. --seeds - 1``. A flight reproduces with ``snamd worlds generate --family F --seed W
@@ -90,9 +90,9 @@ def fly(job: FlightJob) -> dict[str, Any]:
     """One mission in a worker: generate the world, fly it, return the flight's row."""
     import numpy as np
 
+    from sim_bridge.mission import run_sim
     from sim_bridge.worldgen import generate_world, outline_length_m, write_world
     from snamd.config import load_config
-    from snamd.sim_runner import run_sim
 
     t0 = time.perf_counter()
     cfg = load_config(None, job.profile)

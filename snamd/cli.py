@@ -1,69 +1,26 @@
-"""Command line: argument parsing, progress and summary tables; no business logic here."""
+"""Command line: argument parsing, progress and summary tables; no business logic here.
+
+``snamd run``, ``calibrate-arms`` and ``replay`` live here; other packages add commands
+through the ``snamd.commands`` entry-point group (``pyproject.toml``): each entry is a
+function ``add(subparsers)`` that adds one sub-command (the simulator's ``sim``, ``demo``
+and ``worlds``, :mod:`sim_bridge.commands`). snamd imports none of them by name.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
-import time
-from pathlib import Path
+from importlib.metadata import entry_points
 
-from .config import ConfigError, load_config
+from .config import ConfigError
+
+COMMAND_GROUP = "snamd.commands"
 
 
-def _fail(msg: str, code: int = 2) -> int:
+def fail(msg: str, code: int = 2) -> int:
+    """Print ``snamd: error: MSG`` to stderr; the exit code (2: bad input)."""
     print(f"snamd: error: {msg}", file=sys.stderr)
     return code
-
-
-def cmd_sim(args: argparse.Namespace) -> int:
-    from .stop_signals import StopSignals
-
-    # SIGTERM/SIGINT (from here on) end the mission through the core's stop: files written
-    stop = StopSignals().install()
-    try:
-        from sim_bridge.sim_config import load_sim_config
-        from sim_bridge.worlds import WorldError, load_world
-    except ImportError as e:  # pragma: no cover - sim extra missing
-        return _fail(f"the simulator needs the 'sim' extra ({e}); pip install 'snamd[sim,viz]'")
-    from .sim_runner import run_sim
-
-    try:
-        cfg = load_config(args.config, args.profile)
-        world = load_world(args.world)
-        sim_cfg = load_sim_config(args.sim_config)
-    except (ConfigError, WorldError) as e:
-        return _fail(str(e))
-    if args.max_time is not None and not 1.0 <= args.max_time <= 86400.0:
-        return _fail(f"--max-time: {args.max_time:g} is out of range [1, 86400] seconds")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        return _fail(f"--out: {out} exists and is not a folder")
-
-    wall0 = time.monotonic()
-
-    def progress(t: float, state, points: int) -> None:
-        if not args.quiet:
-            rtf = t / max(time.monotonic() - wall0, 1e-6)
-            print(f"  t={t:6.1f} s  {state.name:<18} map points {points:6d}  "
-                  f"({rtf:4.0f}x real time)",
-                  flush=True)
-
-    if not args.quiet:
-        print(f"snamd sim: world {world.name}, profile {cfg.profile}, seed {args.seed} -> {out}",
-              flush=True)
-    try:
-        res = run_sim(world, cfg, out, sim_cfg=sim_cfg, seed=args.seed,
-                      max_time_s=args.max_time, progress=progress,
-                      should_stop=stop.event.is_set)
-    except OSError as e:
-        return _fail(f"cannot write the mission outputs: {e}", 1)
-    from sim_bridge.metrics import format_summary_table
-
-    wall = time.monotonic() - wall0
-    print(format_summary_table(res.metrics))
-    print(f"wall time {wall:.1f} s ({res.metrics.get('flight_time_s') or 0:.1f} s flown); "
-          f"outputs in {out}/ (map.ply, trajectory.csv, metrics.json, map.png)")
-    return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -76,7 +33,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         fc = load_daemon_config(args.config, args.profile)
     except ConfigError as e:
-        return _fail(str(e))
+        return fail(str(e))
     # a watchdog kill (SIGABRT) or a crash leaves the stuck loop's Python stack in the log
     faulthandler.enable()
     logging.basicConfig(level=getattr(logging, args.log_level.upper()),
@@ -85,88 +42,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     return run_daemon(fc, mission_dir=args.mission_dir)
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    from .stop_signals import StopSignals
-
-    # SIGTERM/SIGINT (from here on; PID 1 in a container has no default action) stop the
-    # daemon's mission (Hold), then the autopilot; the files and the summary follow
-    stop = StopSignals().install()
-    try:
-        from sim_bridge.metrics import format_summary_table
-        from sim_bridge.sim_config import load_sim_config
-        from sim_bridge.worlds import WorldError, load_world
-    except ImportError as e:  # pragma: no cover - sim extra missing
-        return _fail(f"the demo needs the 'sim' extra ({e}); pip install 'snamd[sim,viz]'")
-    from .demo import default_out, run_demo
-
-    if not 0.5 <= args.speed <= 5.0:
-        return _fail(f"--speed: {args.speed:g} is out of range [0.5, 5] (MAVSDK's timers are "
-                     "wall-clock)")
-    if args.max_time is not None and not 1.0 <= args.max_time <= 86400.0:
-        return _fail(f"--max-time: {args.max_time:g} is out of range [1, 86400] seconds")
-    try:
-        load_world(args.world)
-        load_sim_config(args.sim_config)
-        if args.config:
-            load_config_for_demo(args.config, args.profile)
-    except (ConfigError, WorldError) as e:
-        return _fail(str(e))
-    out = Path(args.out) if args.out else default_out(args.world)
-    if out.exists() and not out.is_dir():
-        return _fail(f"--out: {out} exists and is not a folder")
-    print(f"snamd demo: world {args.world}, speed {args.speed:g}x -> {out}/", flush=True)
-    print("  sim autopilot and daemon talk MAVLink over UDP loopback; progress follows",
-          flush=True)
-    try:
-        metrics = run_demo(args.world, out, speed=args.speed, profile=args.profile,
-                           config=args.config, seed=args.seed, max_time_s=args.max_time,
-                           quiet=args.quiet, sim_config=args.sim_config, stop=stop)
-    except (RuntimeError, OSError, ValueError) as e:
-        return _fail(f"demo failed: {e}", 1)
-    if metrics is None:
-        print(f"snamd demo: {stop.signame}: stopped before the mission started; "
-              "no mission files", flush=True)
-        return 0
-    print(format_summary_table(metrics))
-    print(f"outputs in {out}/ (map.ply, map.png, trajectory.csv, metrics.json, "
-          f"recording.mcap, log.txt)")
-    return 0
-
-
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from .arm_calibrate import calibrate_arms_over_mavlink
 
     if not 0.5 <= args.duration <= 60.0:
-        return _fail(f"--duration: {args.duration:g} is out of range [0.5, 60] seconds")
+        return fail(f"--duration: {args.duration:g} is out of range [0.5, 60] seconds")
     return calibrate_arms_over_mavlink(args)
-
-
-def cmd_worlds_generate(args: argparse.Namespace) -> int:
-    try:
-        from sim_bridge.worldgen import GenerationError, generate_world, write_world
-    except ImportError as e:  # pragma: no cover - sim extra missing
-        return _fail(f"the world generator needs the 'sim' extra ({e})")
-    if args.seed < 0:
-        return _fail(f"--seed: {args.seed} must be >= 0")
-    try:
-        cfg = load_config(args.config, None)
-        gw = generate_world(args.family, args.seed, cfg.vehicle)
-        path = write_world(gw, args.out)
-    except (ConfigError, GenerationError) as e:
-        return _fail(str(e))
-    except OSError as e:
-        return _fail(f"cannot write {args.out}: {e.strerror or e}", 1)
-    x, y, yaw = gw.data["start"]
-    print(f"{path}: {gw.data['name']} ({gw.params.get('kind', gw.family)}), start "
-          f"[{x:g}, {y:g}] m, yaw {yaw:g} deg")
-    return 0
-
-
-def load_config_for_demo(path: str, profile: str | None) -> None:
-    """Validate a user config before two processes are started on it."""
-    from .daemon_config import load_daemon_config
-
-    load_daemon_config(path, profile)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -180,18 +61,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="snamd", description=(
         "Tactile navigation and mapping for a collision-resilient quadrotor (SNAM)."))
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    s = sub.add_parser("sim", help="lock-step simulated mission (core + MuJoCo physics)")
-    s.add_argument("--world", default="box", help="bundled world NAME or a world YAML PATH")
-    s.add_argument("--out", required=True, help="output folder")
-    s.add_argument("--profile", choices=("snamd", "thesis"), default=None,
-                   help="parameter profile (default: the config's, else snamd)")
-    s.add_argument("--config", default=None, help="snamd YAML config (overlays the profile)")
-    s.add_argument("--sim-config", default=None, help="simulator YAML config")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--max-time", type=float, default=None, help="mission time limit, s")
-    s.add_argument("--quiet", action="store_true", help="no progress lines")
-    s.set_defaults(func=cmd_sim)
-
     r = sub.add_parser("run", help="the daemon: PX4 over MAVLink, the arms, the mission")
     r.add_argument("--config", default=None,
                    help="daemon YAML config (e.g. /etc/snamd/snamd.yaml); default: built-ins")
@@ -214,31 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_replay_arguments(sub.add_parser(
         "replay", help="re-run the core on a flight recording; writes the mission files"))
 
-    d = sub.add_parser("demo", help="a whole simulated mission over MAVLink: sim autopilot "
-                                    "+ daemon as separate processes")
-    d.add_argument("--world", default="box", help="bundled world NAME or a world YAML PATH")
-    d.add_argument("--out", default=None, help="output folder (default out/demo-WORLD-TIME)")
-    d.add_argument("--speed", type=float, default=1.0,
-                   help="simulated seconds per wall second, 0.5-5 (default 1)")
-    d.add_argument("--profile", choices=("snamd", "thesis"), default=None)
-    d.add_argument("--config", default=None, help="daemon YAML config to start from")
-    d.add_argument("--sim-config", default=None, help="simulator YAML config")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--max-time", type=float, default=None, help="mission time limit, s")
-    d.add_argument("--quiet", action="store_true", help="no progress lines")
-    d.set_defaults(func=cmd_demo)
-
-    from sim_bridge.worldgen import FAMILIES
-
-    w = sub.add_parser("worlds", help="generated world files (the suite benchmark's)")
-    wsub = w.add_subparsers(dest="worlds_command", required=True)
-    g = wsub.add_parser("generate", help="write one seeded world of a family")
-    g.add_argument("--family", required=True, choices=FAMILIES)
-    g.add_argument("--seed", type=int, required=True, help="same family + seed, same file")
-    g.add_argument("--out", required=True, help="world YAML file to write")
-    g.add_argument("--config", default=None,
-                   help="snamd YAML config whose vehicle geometry (guards) to plan for")
-    g.set_defaults(func=cmd_worlds_generate)
+    for ep in sorted(entry_points(group=COMMAND_GROUP), key=lambda e: e.name):
+        try:
+            add_command = ep.load()
+        except ImportError:  # pragma: no cover - a plugin whose package is not installed
+            continue
+        add_command(sub)
     return p
 
 

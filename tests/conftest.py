@@ -35,6 +35,7 @@ FILE_TIERS: dict[str, str] = {
     "test_core.py": "unit",
     "test_filters.py": "unit",
     "test_frames.py": "unit",
+    "test_import_direction.py": "unit",
     "test_fsm.py": "unit",
     "test_imu_arms.py": "unit",
     "test_map_writer.py": "unit",

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from snamd.demo import free_udp_port
+from sim_bridge.demo import free_udp_port
 
 
 @pytest.fixture

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from snamd.demo import DemoRun
+from sim_bridge.demo import DemoRun
 from snamd.map_writer import read_ply_points
 
 SPEED = 3.0
@@ -122,9 +122,9 @@ def box_demo(tmp_path_factory):
 
 
 def test_demo_flies_box_closes_loop_and_matches_lockstep(box_demo, tmp_path):
+    from sim_bridge.mission import run_sim
     from sim_bridge.worlds import load_world
     from snamd.config import load_config
-    from snamd.sim_runner import run_sim
 
     out, m = box_demo
     for f in ("map.ply", "map.png", "trajectory.csv", "metrics.json", "log.txt",

@@ -17,8 +17,8 @@ from snamd.replay import add_replay_arguments, cmd_replay, replay, replay_config
 from snamd.types import EndReason
 
 pytest.importorskip("mujoco")
+from sim_bridge.mission import run_sim  # noqa: E402
 from sim_bridge.worlds import load_world  # noqa: E402
-from snamd.sim_runner import run_sim  # noqa: E402
 
 FLIGHT_S = 20.0
 

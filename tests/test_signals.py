@@ -26,7 +26,7 @@ import yaml
 from faults.scenarios import autopilot_lines, wait_autopilot_line
 from test_e2e_daemon import _start, _wait_line, _wait_mission_time
 
-from snamd.demo import free_udp_port
+from sim_bridge.demo import free_udp_port
 from snamd.map_writer import read_ply_points
 
 STOP_WITHIN_S = 2.0          # issue 16: a signal in any phase ends the daemon within 2 s
@@ -329,7 +329,7 @@ def test_map_png_draws_a_bounded_trajectory_with_every_state_change():
 def test_demo_stops_its_daemon_when_the_autopilot_exits(tmp_path):
     """The autopilot gone (a crash, a file it refuses): the demo stops the daemon at once
     and says why, instead of the daemon waiting for a heartbeat for ever."""
-    from snamd.demo import DemoRun
+    from sim_bridge.demo import DemoRun
 
     run = DemoRun("box", tmp_path / "demo", speed=1.0, quiet=True)
     run.ap_cmd = [sys.executable, "-c", "import sys; print('boom'); sys.exit(3)"]

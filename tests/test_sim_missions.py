@@ -1,4 +1,4 @@
-"""Lock-step simulated missions (snamd.sim_runner.run_sim) against the issue's acceptance
+"""Lock-step simulated missions (sim_bridge.mission.run_sim) against the issue's acceptance
 targets, profile snamd, seed 0.
 
 Every mission is deterministic for its seed, so each world is flown once per module: a
@@ -121,8 +121,8 @@ class Mission:
 def _fly(world_ref: str, out_dir: str, max_time_s: float | None, write_png: bool,
          profile: str = PROFILE, seed: int = SEED) -> Mission:
     """One mission in a worker process; ``world_ref`` is a bundled name or a YAML path."""
+    from sim_bridge.mission import run_sim
     from snamd.config import load_config
-    from snamd.sim_runner import run_sim
 
     world = load_world(world_ref)
     res = run_sim(world, load_config(None, profile), out_dir, seed=seed,
@@ -490,7 +490,7 @@ def test_a_give_up_in_the_physics_ends_beside_the_wall_it_touched(tmp_path):
     """A give-up (no recovery allowed, stuck after 0.3 s on the box's first face) flies
     back to where the wall was last touched, stood off recover_backoff_m, and holds there:
     beside the box, not in free space."""
-    from snamd.sim_runner import run_sim
+    from sim_bridge.mission import run_sim
 
     cfg = config_from_dict({"mission": {"recover_max_attempts": 0, "stuck_time_s": 0.3}})
     world = load_world("box")

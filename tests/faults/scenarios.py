@@ -3,7 +3,7 @@
 Shared by the fault-injection tests (``tests/faults/test_*.py``, which assert on the
 outcome) and ``benchmarks/faults.py`` (which prints the outcome as a table). An end-to-end
 scenario flies the box world with the daemon process against the sim autopilot process
-(:class:`snamd.demo.DemoRun`, the sim at 3x: MAVSDK's and PX4's timers are wall-clock),
+(:class:`sim_bridge.demo.DemoRun`, the sim at 3x: MAVSDK's and PX4's timers are wall-clock),
 injects the fault at mission time ~8-12 s and collects:
 
 * the injection's wall time (the autopilot's own ``fault:`` log line for control-channel
@@ -40,12 +40,12 @@ if str(_TESTS) not in sys.path:            # the benchmark imports this module d
 
 from test_e2e_daemon import _metrics, _wait_line, _wait_mission_time  # noqa: E402
 
-from snamd.demo import DemoRun  # noqa: E402
+from sim_bridge.demo import DemoRun  # noqa: E402
 from snamd.map_writer import read_ply_points  # noqa: E402
 
 SPEED = 3.0
 WORLD = "box"
-# The reaction timeouts the runs fly with. Default: the demo's (snamd/demo.py), which ride
+# The reaction timeouts the runs fly with. Default: the demo's (sim_bridge/demo.py), which ride
 # out this VM's stalls (its processes are descheduled for 0.1-0.25 s now and then, which
 # ended a 0.2 s run on "odometry stale" before its fault was injected). The benchmark sets
 # the drone's own defaults (daemon_config.DaemonConfig) to measure the latencies a drone

@@ -103,10 +103,10 @@ def recording(tmp_path_factory) -> bytes:
     clock advances 10 ms per look, so it commits a chunk about every 50 records)."""
     import itertools
 
+    from sim_bridge.mission import run_sim
     from sim_bridge.worlds import load_world
     from snamd.config import load_config
     from snamd.recorder import FlightRecorder
-    from snamd.sim_runner import run_sim
 
     ticks = itertools.count()
 

@@ -1,9 +1,10 @@
 """Lock-step simulated mission: the core against MuJoCo physics, faster than real time.
 
 The same ``Core.step`` the daemon runs, fed by the simulator's sensors, its setpoints
-flown by the emulated autopilot. Physics steps at ``dt`` (2 ms), the autopilot at its
-rate, the sensors at theirs (100 Hz), the core at the control rate (50 Hz) with the newest
-samples. Ground truth (true contacts) is logged for metrics only; the core never sees it.
+flown by the emulated autopilot: the plant (:class:`sim_bridge.plant.Plant`) steps at
+``dt`` (2 ms), its controller at its rate, its sensors at theirs (100 Hz), the core at the
+control rate (50 Hz) with the newest samples. Ground truth (true contacts) is logged for
+metrics only; the core never sees it.
 
 Before the mission the vehicle hovers still for ``calibration_s`` and the arms' neutral
 angles are calibrated from the arm sensors (snamd.calibration), as on the real drone.
@@ -19,13 +20,17 @@ from typing import Any
 
 import numpy as np
 
-from .calibration import neutral_from_samples
-from .config import SnamConfig, config_to_dict
-from .core import Core
-from .frames import rot_world_to_body
-from .map_writer import PlyMapWriter
-from .mission_log import TrajectoryLog, write_metrics, write_plot
-from .types import EndReason, State
+from snamd.calibration import neutral_from_samples
+from snamd.config import SnamConfig, config_to_dict
+from snamd.core import Core
+from snamd.frames import rot_world_to_body
+from snamd.map_writer import PlyMapWriter
+from snamd.mission_log import TrajectoryLog, write_metrics, write_plot
+from snamd.types import EndReason, State
+
+from .metrics import compute_mission_metrics
+from .plant import Plant
+from .sim_config import SimConfig
 
 
 @dataclass
@@ -56,12 +61,6 @@ def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: 
     own stop (end reason ``stopped``, recorded as a stop, as the daemon does), so the next
     tick releases the mapper's held-back points and every file is written as after any end.
     """
-    from sim_bridge.autopilot import EmulatedAutopilot
-    from sim_bridge.metrics import compute_mission_metrics
-    from sim_bridge.physics import XplorerSim
-    from sim_bridge.sensors import Sensors
-    from sim_bridge.sim_config import SimConfig
-
     sim_cfg = sim_cfg or SimConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -69,32 +68,20 @@ def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: 
         cfg = dataclasses.replace(cfg, mission=dataclasses.replace(cfg.mission,
                                                                    max_time_s=max_time_s))
     veh = cfg.vehicle
-    sim = XplorerSim(world, veh, sim_cfg.physics)
-    ap = EmulatedAutopilot(sim_cfg.autopilot, veh.mass_kg, veh.yaw_inertia_kg_m2)
-    sensors = Sensors(sim_cfg.sensors, veh, seed, height_m=sim_cfg.physics.body_z_m)
-    g = cfg.wrench.gravity_m_s2
-    dt = sim.dt_s
+    plant = Plant.emulated_px4(world, veh, sim_cfg, seed, cfg.wrench.gravity_m_s2)
+    sim, ap = plant.physics, plant.controller
     ctrl_period = 1.0 / cfg.control.control_rate_hz
-    steps_per_tick = max(1, round(ctrl_period / dt))
-
-    st = sim.state()
-    ap.set_setpoint(st.pos_xy_m, st.yaw_rad)
-    force, torque = np.zeros(2), 0.0
+    steps_per_tick = max(1, round(ctrl_period / plant.dt_s))
     latest_odom, latest_arms = None, None
 
     def advance() -> None:
-        nonlocal force, torque, latest_odom, latest_arms
+        nonlocal latest_odom, latest_arms
         for _ in range(steps_per_tick):
-            s = sim.state()
-            force, torque = ap.update(s.t_s, s)
-            q = ap.attitude_quaternion(force, s.yaw_rad, veh.mass_kg, g)
-            o = sensors.odometry(s.t_s, s, q)
-            if o is not None:
-                latest_odom = o
-            a = sensors.arm_angles(s.t_s, s)
-            if a is not None:
-                latest_arms = a
-            sim.step(force, torque)
+            out = plant.step()
+            if out.odometry is not None:
+                latest_odom = out.odometry
+            if out.arm_angles is not None:
+                latest_arms = out.arm_angles
 
     # ---- calibration hover: arm neutral angles from the sensors, vehicle still
     samples: list[tuple] = []
@@ -111,7 +98,7 @@ def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: 
     writer = PlyMapWriter(out / "map.ply", binary=False)
     log = TrajectoryLog(out / "trajectory.csv")
     if recorder_factory is None and record:
-        from .recorder import sim_recorder_factory
+        from snamd.recorder import sim_recorder_factory
         recorder_factory = sim_recorder_factory(world, seed)
     recorder = recorder_factory(out, cfg) if recorder_factory else None
     events: list[tuple[float, str]] = []

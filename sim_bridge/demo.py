@@ -40,9 +40,14 @@ from typing import Any
 import numpy as np
 import yaml
 
-from .config import read_config_mapping
-from .mission_log import preload_plot
-from .stop_signals import StopSignals
+from snamd.config import read_config_mapping
+from snamd.map_writer import read_ply_points
+from snamd.mission_log import preload_plot, write_metrics, write_plot
+from snamd.stop_signals import StopSignals
+from snamd.types import EndReason
+
+from .metrics import compute_mission_metrics
+from .worlds import load_world
 
 DEMO_ODOM_TIMEOUT_S = 0.5
 DEMO_LOOP_STALL_S = 0.35
@@ -127,8 +132,6 @@ class DemoRun:
                  max_time_s: float | None = None, quiet: bool = False,
                  sim_config: str | None = None, daemon_overrides: dict | None = None,
                  env: dict[str, str] | None = None):
-        from sim_bridge.worlds import load_world
-
         self.world_arg = world_arg
         self.world = load_world(world_arg)
         self.out = Path(out)
@@ -251,12 +254,6 @@ class DemoRun:
 
     def finish(self) -> dict[str, Any]:
         """Ground-truth metrics (as ``snamd sim`` computes them) and map.png."""
-        from sim_bridge.metrics import compute_mission_metrics
-
-        from .map_writer import read_ply_points
-        from .mission_log import write_metrics, write_plot
-        from .types import EndReason
-
         out = self.out
         try:
             dm_metrics = json.loads((out / "metrics.json").read_text())
