@@ -71,6 +71,7 @@ class FlightJob:
     profile: str = "snamd"
     max_time_s: float | None = None     # None: the per-world budget
     out_root: str = ""                  # "" : a temporary folder, removed afterwards
+    config: str | None = None           # a YAML overlay on the profile (snamd's format)
 
 
 def time_budget_s(outline_m: float, traverse_speed_m_s: float) -> float:
@@ -95,7 +96,7 @@ def fly(job: FlightJob) -> dict[str, Any]:
     from snamd.config import load_config
 
     t0 = time.perf_counter()
-    cfg = load_config(None, job.profile)
+    cfg = load_config(job.config, job.profile)
     gw = generate_world(job.family, job.world_seed, cfg.vehicle)
     world = gw.world()
     budget = job.max_time_s if job.max_time_s is not None else \
@@ -268,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--world-seed0", type=int, default=0, help="first world seed")
     ap.add_argument("--seeds", type=int, default=2, help="sim seeds per world")
     ap.add_argument("--profile", choices=("snamd", "thesis"), default="snamd")
+    ap.add_argument("--config", help="a config YAML laid over the profile (every flight)")
     ap.add_argument("--max-time", type=float, default=None,
                     help="mission time limit, s (default: the per-world budget)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
@@ -300,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--max-time: {args.max_time:g} is out of range [1, 86400] s")
         out_root = str(args.keep) if args.keep else ""
         # interleaved, so a partial run covers every family
-        jobs = [FlightJob(f, w, s, args.profile, args.max_time, out_root)
+        jobs = [FlightJob(f, w, s, args.profile, args.max_time, out_root, args.config)
                 for w in range(args.world_seed0, args.world_seed0 + args.worlds)
                 for s in range(args.seeds) for f in fams]
         print(f"world suite: {len(jobs)} flights ({len(fams)} families x {args.worlds} "
@@ -326,7 +328,8 @@ def main(argv: list[str] | None = None) -> int:
         limit = "the per-world budget (60 s + 2 laps of the outline at the traverse speed)" \
             if args.max_time is None else f"{args.max_time:g} s"
         note = (f"{len(rows)} flights ({len(fams)} families x {args.worlds} worlds from seed "
-                f"{args.world_seed0} x {args.seeds} sim seeds), profile {args.profile}, time "
+                f"{args.world_seed0} x {args.seeds} sim seeds), profile {args.profile}"
+                f"{', config ' + args.config if args.config else ''}, time "
                 f"limit {limit}; {wall:.0f} s wall on {args.jobs} worker processes.")
     if args.note:
         note += " " + args.note

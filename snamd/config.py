@@ -153,6 +153,9 @@ class ControlConfig:
                           "frontier = thesis: setpoint d_step ahead; carrot = moves at a speed")
     turning_mode: str = choice("round", ("round", "hold"),
                                "hold = thesis: hold position and yaw; round = pivot on the wall")
+    normal_mode: str = choice("axis", ("axis", "continuous"),
+                              "axis = thesis: C_n one of the four body axes; continuous = "
+                              "C_n at any angle, from the force, the body squared to it")
     explore_speed_m_s: float = num(0.2, 0.01, 3.0, "setpoint advance rate while exploring")
     traverse_speed_m_s: float = num(0.12, 0.01, 3.0, "setpoint advance rate along lambda")
     control_rate_hz: float = num(50.0, 1.0, 500.0)

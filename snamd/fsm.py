@@ -168,6 +168,8 @@ class FsmOutput:
     prev_contact_normal: str | None = None
     events: list[str] = field(default_factory=list)
     end_reason: EndReason | None = None
+    contact_normal_body: np.ndarray | None = None  # C_n as a body unit vector (any angle)
+    move_dir_body: np.ndarray | None = None        # lambda as a body unit vector
 
 
 class SnamFsm:
@@ -189,6 +191,16 @@ class SnamFsm:
         self.t_start: float | None = None
         self.cn: str | None = None
         self.lam: str | None = None
+        # C_n and lambda as body unit vectors: the axes named by cn/lam (axis mode, the
+        # thesis' Algorithm 3), or any angle (continuous mode: see _track_normal)
+        self.continuous = self.ctl.normal_mode == "continuous"
+        self.cn_b = AXES["+X"]
+        self.lam_b = AXES["+Y"]
+        self._cn_w: np.ndarray | None = None      # continuous: C_n held in the world
+        self._renamed = False                      # continuous: C_n's axis name turned
+        self._touch_s = 0.0                        # continuous: a guard held touching
+        self._ahead_s = 0.0                        # continuous: pushed back from ahead
+        self._face_lam_w: np.ndarray | None = None
         self.end_reason: EndReason | None = None
         self._hold_here = False
         # exploration line (world)
@@ -256,12 +268,97 @@ class SnamFsm:
         self._explore_limit_m: float | None = None
         self._enter(State.EXPLORATION, t, events, why)
 
-    def _start_traversal(self, t: float, cn: str, events: list[str], why: str) -> None:
+    def _start_traversal(self, t: float, cn: str, events: list[str], why: str,
+                         cn_b: np.ndarray | None = None) -> None:
         if self.cn != cn:
             events.append(f"contact normal {cn}, move direction {MOVE_DIRECTION[cn]}")
-        self.cn, self.lam = cn, MOVE_DIRECTION[cn]
+        self._set_normal(cn, cn_b)
         self._reset_traversal(t)
         self._enter(State.TACTILE_TRAVERSAL, t, events, why)
+
+    def _set_normal(self, cn: str, cn_b: np.ndarray | None = None) -> None:
+        """C_n and lambda by name (the nearest body axis) and as body unit vectors: the
+        axis itself in axis mode; in continuous mode ``cn_b`` as measured, and lambda is
+        C_n turned +90 deg (the wall on the right, as Algorithm 3's table)."""
+        self.cn, self.lam = cn, MOVE_DIRECTION[cn]
+        if cn_b is None or not self.continuous:
+            self.cn_b, self.lam_b = AXES[cn], AXES[self.lam]
+        else:
+            u = np.asarray(cn_b, float) / float(np.linalg.norm(cn_b))
+            self.cn_b, self.lam_b = u, np.array([-u[1], u[0]])
+        self._cn_w = None           # anchored in the world on the next Traversal tick
+
+    @property
+    def conformed(self) -> bool:
+        """In contact and square to the wall: the arm model's axis normals hold (wrench.py).
+        Continuous mode: only once the held C_n is within ``CONFORMED_DEG`` of its axis."""
+        if self.state not in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING):
+            return False
+        if not self.continuous or self.cn is None:
+            return True
+        return float(self.cn_b @ AXES[self.cn]) >= math.cos(math.radians(self.CONFORMED_DEG))
+
+    def _track_normal(self, f: np.ndarray, rot: np.ndarray, dt: float, settled: bool) -> None:
+        """Continuous mode: C_n followed at any angle, held in the world frame.
+
+        The measured normal is the pressing force's direction with the expected sliding
+        friction taken out: the obstacle pushes the vehicle with ``-N C_n - mu N lambda``
+        while it slides along lambda, so ``C_n ~ -f - mu N lambda``. The held C_n turns
+        towards it with time constant ``NORMAL_TAU_S`` (the filter's noise, not the wall,
+        is what a faster one follows), at most ``NORMAL_RATE_RAD_S``, and only in steady
+        contact: a guard rolling off an edge says nothing about the face. The name (the
+        nearest body axis: which guards lead and trail) changes only past 50 deg, and
+        every ``FACE_TURN_DEG`` of turn starts a new face for the mapper, so a curve is
+        mapped as short faces, none of them a line to be cut at a false corner.
+        """
+        if self._cn_w is None:
+            self._cn_w = rot @ self.cn_b
+            self._face_lam_w = rot @ self.lam_b
+        f_n = -float(f @ self.cn_b)
+        if settled and not self._past_end and f_n >= self.th.f_release_n:
+            meas = -f
+            if self._speed_m_s > self.SLIDING_M_S:
+                meas = meas - self.cfg.wrench.contact_friction * f_n * self.lam_b
+            m_w = rot @ meas
+            cw = self._cn_w
+            ang = math.atan2(cw[0] * m_w[1] - cw[1] * m_w[0], float(cw @ m_w))
+            lim = self.NORMAL_RATE_RAD_S * dt
+            step = min(max(ang * dt / self.NORMAL_TAU_S, -lim), lim)
+            c, s = math.cos(step), math.sin(step)
+            self._cn_w = np.array([c * cw[0] - s * cw[1], s * cw[0] + c * cw[1]])
+        u = rot.T @ self._cn_w
+        self.cn_b, self.lam_b = u, np.array([-u[1], u[0]])
+        if float(u @ AXES[self.cn]) < math.cos(math.radians(50.0)):
+            self.cn = max(AXES, key=lambda k: float(u @ AXES[k]))
+            self.lam = MOVE_DIRECTION[self.cn]
+        lam_w = rot @ self.lam_b
+        if float(lam_w @ self._face_lam_w) < math.cos(math.radians(self.FACE_TURN_DEG)):
+            self.face_id += 1
+            self._face_lam_w = lam_w
+            self._face_frame, self._face_n = None, None
+
+    def _guard_touch(self, inp: FsmInput, f: np.ndarray) -> str | None:
+        """Continuous mode: a first contact from the arm springs, the contact sensor of
+        record where they exist. A glancing hit on a wall oblique to the heading slides the
+        vehicle along it with ~0.9 N, which the force filter takes seconds to bring past
+        f_0 (measured: 3 s and 0.3 m of the face); a guard held bent for ``TOUCH_S`` with
+        the force past f_release is the wall, on the side the force comes from."""
+        touching = inp.guard_contact is not None and bool(np.any(inp.guard_contact))
+        n = float(np.linalg.norm(f))
+        self._touch_s = self._touch_s + inp.dt_s if touching and n >= self.th.f_release_n \
+            else 0.0
+        if self._touch_s < self.TOUCH_S:
+            return None
+        return contact_normal_from_force(f, 0.5 * n)
+
+    TOUCH_S = 0.1
+    AHEAD_S = 0.1
+    CONFORMED_DEG = 5.0
+    NORMAL_TAU_S = 0.4
+    NORMAL_RATE_RAD_S = 0.6
+    SLIDING_M_S = 0.03
+    FACE_TURN_DEG = 15.0
+    CONTINUOUS_ALIGN_RATE_RAD_S = 0.4
 
     def _start_turning(self, t: float, sign: float, events: list[str], why: str) -> None:
         self._press_s = 0.0
@@ -314,9 +411,9 @@ class SnamFsm:
         self.progress_cells_since_recover = 0
         rot = rot_body_to_world(yaw)
         if self.good_cn_world is None:
-            cn_b = AXES[self.cn] if self.cn else np.array([1.0, 0.0])
+            cn_b = self.cn_b if self.cn else np.array([1.0, 0.0])
             self.good_cn_world = rot @ cn_b
-            self.good_lam_world = rot @ AXES[MOVE_DIRECTION[self.cn or "+X"]]
+            self.good_lam_world = rot @ (self.lam_b if self.cn else AXES["+Y"])
         self.recover_phase = 1
         self._recover_skip_m = self.ms.recover_skip_m if skip else 0.0
         self.recover_target = pos - self.ms.recover_backoff_m * self.good_cn_world
@@ -464,13 +561,15 @@ class SnamFsm:
         if st == State.EXPLORATION:
             yaw_rate_hit = abs(inp.yaw_rate_rad_s) > th.yaw_rate_turn_rad_s
             cn = contact_normal_from_force(f, th.f_contact_n)
+            if self.continuous and cn is None:
+                cn = self._guard_touch(inp, f)
             if self.thesis_turning and yaw_rate_hit:
                 self._start_thesis_turn(inp, pos, rot, events)
             elif cn is not None:
                 if self.first_contact_xy is None:
                     self.first_contact_xy = pos.copy()
                     events.append(f"first contact at ({pos[0]:.3f}, {pos[1]:.3f})")
-                self._start_traversal(inp.t_s, cn, events, "force above f_0")
+                self._start_traversal(inp.t_s, cn, events, "force above f_0", -f)
                 self._bumpless(pos, rot)
             elif self._explore_limit_m is not None and \
                     float((pos - self.line_origin) @ self.line_dir) > self._explore_limit_m:
@@ -490,7 +589,7 @@ class SnamFsm:
 
         elif st == State.TACTILE_TRAVERSAL:
             self._traverse(inp, f, pos, rot, yaw_des, events)
-            corner = self.cn != prev_cn
+            corner = self.cn != prev_cn and not self._renamed
         elif st == State.TACTILE_TURNING:
             self._turn(inp, f, pos, rot, dt, events)
         elif st == State.RECOVER:
@@ -517,37 +616,39 @@ class SnamFsm:
         return FsmOutput(self.sp_xy.copy(), wrap_2pi(self.yaw_sp), self.state, self.cn,
                          self.lam, self.acc_ff.copy(), self.vel_ff.copy(), self.yaw_rate_ff, corner,
                          self.face_id, prev_cn, events,
-                         self.end_reason)
+                         self.end_reason,
+                         None if self.cn is None else self.cn_b.copy(),
+                         None if self.lam is None else self.lam_b.copy())
 
     # ------------------------------------------------------------------ states
     def _leading_guard(self) -> int:
         """The guard on the C_n side furthest along lambda."""
         c = self.geom.guard_centres_body_m()
-        side = c @ AXES[self.cn] > 0
-        return int(np.argmax(np.where(side, c @ AXES[self.lam], -np.inf)))
+        side = c @ self.cn_b > 0
+        return int(np.argmax(np.where(side, c @ self.lam_b, -np.inf)))
 
     def _trailing_guard(self) -> int:
         """The guard on the C_n side furthest against lambda (the pivot at an outer corner)."""
         c = self.geom.guard_centres_body_m()
-        side = c @ AXES[self.cn] > 0
-        return int(np.argmax(np.where(side, -(c @ AXES[self.lam]), -np.inf)))
+        side = c @ self.cn_b > 0
+        return int(np.argmax(np.where(side, -(c @ self.lam_b), -np.inf)))
 
     def _bumpless(self, pos: np.ndarray, rot: np.ndarray) -> None:
         """Start the interaction controller at the offset the last setpoint had along C_n."""
-        lead = float((self.sp_xy - pos) @ (rot @ AXES[self.cn]))
+        lead = float((self.sp_xy - pos) @ (rot @ self.cn_b))
         self.contact_adm.reset(max(lead, 0.0))
 
     def _contact_setpoint(self, pos: np.ndarray, rot: np.ndarray, f: np.ndarray,
                           along_lam_m: float, dt: float, speed: float = 0.0,
                           f_des: float | None = None) -> None:
-        cn_b = AXES[self.cn]
+        cn_b = self.cn_b
         f_des = self.th.f_des_n if f_des is None else f_des
         f_n = -float(f @ cn_b)             # pressing force, positive in contact
         x_adm = self.contact_adm.step(f_des, f_n, dt)
-        delta_b = along_lam_m * AXES[self.lam] + x_adm * cn_b
+        delta_b = along_lam_m * self.lam_b + x_adm * cn_b
         self.sp_xy = pos + rot @ delta_b
         if not self.frontier_advance:
-            self.vel_ff = speed * (rot @ AXES[self.lam])
+            self.vel_ff = speed * (rot @ self.lam_b)
         if self.ctl.force_feedforward:
             # push f_des into the wall directly and cancel the expected sliding friction;
             # fade both out as the contact goes, so a lost wall does not fling the vehicle
@@ -555,7 +656,7 @@ class SnamFsm:
             m = self.cfg.vehicle.mass_kg
             friction = self.cfg.wrench.contact_friction * max(f_n, 0.0) if speed > 0 else 0.0
             self.acc_ff = share * ((f_des / m) * (rot @ cn_b)
-                                   + (friction / m) * (rot @ AXES[self.lam]))
+                                   + (friction / m) * (rot @ self.lam_b))
 
     def _lambda_advance(self, speed: float, dt: float, pos: np.ndarray,
                         rot: np.ndarray) -> float:
@@ -567,7 +668,7 @@ class SnamFsm:
         """
         if self.frontier_advance:
             return self.th.d_step_m
-        lam_w = rot @ AXES[self.lam]
+        lam_w = rot @ self.lam_b
         moved = 0.0 if self._lead_pos is None else float((pos - self._lead_pos) @ lam_w)
         self._lead_pos = pos.copy()
         self.lam_carrot = min(max(self.lam_carrot + speed * dt - moved, 0.0), self.th.d_step_m)
@@ -576,8 +677,19 @@ class SnamFsm:
     def _traverse(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
                   yaw_des: float, events: list[str]) -> None:
         th = self.th
-        lam_axis = self.lam[1]
-        new_cn = contact_normal_from_force(f, th.f_contact_n, lam_axis)
+        self._renamed = False
+        if self.continuous:
+            name = self.cn
+            self._track_normal(f, rot, inp.dt_s, inp.t_s - self.t_state >= th.contact_settle_s)
+            self._renamed = self.cn != name
+            # a wall ahead along lambda (at any angle), pushing back for AHEAD_S: a concave
+            # corner (not one spike of the force estimate's noise)
+            ahead = float(f @ self.lam_b) < -th.f_contact_n
+            self._ahead_s = self._ahead_s + inp.dt_s if ahead else 0.0
+            new_cn = self.lam if self._ahead_s >= self.AHEAD_S else None
+        else:
+            lam_axis = self.lam[1]
+            new_cn = contact_normal_from_force(f, th.f_contact_n, lam_axis)
         if (not self.thesis_turning and self._past_end and self._face_followed(pos)
                 and new_cn == self.lam):
             # the face ended under the leading guard and something is right ahead of it:
@@ -592,10 +704,10 @@ class SnamFsm:
         # back on the next tick (15 flips in 0.28 s were measured).
         if new_cn is not None and new_cn != self.cn and new_cn == self.lam:
             events.append(f"contact normal {self.cn} -> {new_cn} (concave corner)")
-            self.cn, self.lam = new_cn, MOVE_DIRECTION[new_cn]
+            self._set_normal(new_cn, None if not self.continuous else self.lam_b)
             self._reset_traversal(inp.t_s)
             self._bumpless(pos, rot)
-        f_n = -float(f @ AXES[self.cn])
+        f_n = -float(f @ self.cn_b)
         in_contact = f_n >= th.f_release_n
         self.lost_s = 0.0 if in_contact else self.lost_s + inp.dt_s
         # the give-up's safe point: a wall touched for sure, so a guard on it where the arm
@@ -605,7 +717,7 @@ class SnamFsm:
         if in_contact and self._speed_m_s <= self.CONTACT_SPEED_MAX_M_S and (
                 inp.guard_contact is None or bool(np.any(inp.guard_contact))):
             self.last_contact_xy = pos.copy()
-            self.last_contact_cn_w = rot @ AXES[self.cn]
+            self.last_contact_cn_w = rot @ self.cn_b
         settled = inp.t_s - self.t_state >= th.contact_settle_s
         if self.thesis_turning:
             if abs(inp.yaw_rate_rad_s) > th.yaw_rate_turn_rad_s:
@@ -707,9 +819,9 @@ class SnamFsm:
         # deflected, and turning the frame about the world origin would move the line)
         if self._face_frame is None and learn:
             # fixed once the vehicle has conformed to the face (settled traversal)
-            self._face_frame = (rot @ AXES[self.cn], rot @ AXES[self.lam])
+            self._face_frame = (rot @ self.cn_b, rot @ self.lam_b)
         cn_w, lam_w = self._face_frame if self._face_frame is not None else (
-            rot @ AXES[self.cn], rot @ AXES[self.lam])
+            rot @ self.cn_b, rot @ self.lam_b)
         rim_n = float(c_w @ cn_w) + g.guard_radius_m
         if learn:
             self._face_n = rim_n if self._face_n is None else \
@@ -739,9 +851,16 @@ class SnamFsm:
             # the path's frame is fixed while it is recorded: axes turning with the held yaw
             # would turn about the world origin and fake a slope of |pos| x (yaw change)
             rot_h = rot_body_to_world(self._yaw_target)
-            self._path_frame = (rot_h @ AXES[self.lam], rot_h @ AXES[self.cn])
+            self._path_frame = (rot_h @ self.lam_b, rot_h @ self.cn_b)
         lam_w, cn_w = self._path_frame
-        if in_contact and not self._past_end:    # past the end the path says nothing
+        if self.continuous:
+            # square the body to the held C_n: turn by the angle from its axis to it
+            ax = AXES[self.cn]
+            delta = math.atan2(ax[0] * self.cn_b[1] - ax[1] * self.cn_b[0],
+                               float(ax @ self.cn_b))
+            self._yaw_target = self._yaw_hold + angle_diff(inp.yaw_rad + delta,
+                                                           wrap_2pi(self._yaw_hold))
+        elif in_contact and not self._past_end:    # past the end the path says nothing
             self._path.append((float(pos @ lam_w), float(pos @ cn_w)))
         if len(self._path) >= 10:
             sv = np.asarray(self._path)
@@ -753,7 +872,8 @@ class SnamFsm:
                     lim = math.radians(8.0)
                     self._yaw_target = self._yaw_target - min(max(alpha, -lim), lim)
                 self._path = []
-        step = self.ALIGN_RATE_RAD_S * inp.dt_s
+        step = (self.CONTINUOUS_ALIGN_RATE_RAD_S if self.continuous
+                else self.ALIGN_RATE_RAD_S) * inp.dt_s
         self._yaw_hold += min(max(self._yaw_target - self._yaw_hold, -step), step)
         # keep the admittance's state on the held yaw so a later release is smooth
         self.yaw_adm.offset(angle_diff(self._yaw_hold, self.yaw_adm.value_unwrapped))
@@ -824,7 +944,7 @@ class SnamFsm:
                 # turns about the face point it was released from (see _start_thesis_turn)
                 self.sp_xy = self._pivot_w + rot_body_to_world(self.turn_yaw) @ self._pivot_rb
             return
-        f_n = -float(f @ AXES[self.cn])
+        f_n = -float(f @ self.cn_b)
         if self.turned_rad >= math.radians(th.turn_min_deg):
             # the next face stops the rotation about the edge (the body lags the commanded
             # yaw), or presses the guard harder than the pivot does
@@ -837,7 +957,7 @@ class SnamFsm:
             li = self._leading_guard()
             lead = inp.guard_contact is not None and bool(inp.guard_contact[li]) and (
                 inp.guard_normal_body is None
-                or float(inp.guard_normal_body[li] @ AXES[self.cn]) < -0.5)
+                or float(inp.guard_normal_body[li] @ self.cn_b) < -0.5)
             if blocked or lead or self._press_s >= 0.3:
                 self._start_traversal(inp.t_s, self.cn, events,
                                       "next face: yaw blocked" if blocked else
