@@ -29,8 +29,28 @@ What MAVSDK does by itself and what that means for us (measured or from its sour
   feed-forward dropped, closes the loop at 99.3 % area accuracy with the lead).
 * Flight modes are compared as enum members: on Python 3.11 ``str(FlightMode.OFFBOARD)``
   is "7".
-* ``health_all_ok`` needs GPS; indoors (motion capture) we wait for
-  ``health.is_local_position_ok`` instead.
+* ``health_all_ok`` needs GPS, and ``health.is_local_position_ok`` is set true by every
+  LOCAL_POSITION_NED it receives (besides SYS_STATUS's GPS/flow/vision bits): neither tells
+  a valid estimate from PX4 1.15's stream (below). SYS_STATUS is read directly instead,
+  through MAVSDK's MavlinkDirect plugin.
+
+What real PX4 (v1.15.2 SITL) showed, and what the link does about it:
+
+* PX4 1.15 streams LOCAL_POSITION_NED on every estimator update, valid or not (52 m of
+  drift was seen before EKF2 aligned), so a first or a steady stream proves nothing.
+  PX4 fills SYS_STATUS from its health report (``mavlink/streams/SYS_STATUS.hpp``): the
+  local position estimate's health component is the MAV_SYS_STATUS_AHRS bit, healthy when
+  the estimator checks report no error or warning for it. That bit (present, enabled and
+  healthy) is the valid estimate (:func:`estimate_ok_from_sys_status`), and
+  :meth:`MavlinkLink.local_position_valid` asks for it and a fresh, finite stream.
+* Arming is PX4's call: it answers COMMAND_DENIED ("Arming denied: Resolve system health
+  failures first") until its arming checks pass, then says "Ready for takeoff!". The same
+  verdict is SYS_STATUS's MAV_SYS_STATUS_PREARM_CHECK health bit (set when the health
+  report's ``can_arm_mode_flags`` allow the current mode). :meth:`MavlinkLink.arm` waits
+  for it (bounded, logging what it waits for and PX4's own status texts), then retries a
+  denied arming a few times.
+* ``connect`` is cancellable at once (a SIGTERM while no autopilot answers must not wait
+  out the connect timeout).
 """
 
 from __future__ import annotations
@@ -39,6 +59,7 @@ import asyncio
 import collections
 import contextlib
 import enum
+import json
 import logging
 import math
 import threading
@@ -150,6 +171,30 @@ def setpoint_to_px4(sp: Setpoint, ground_z_ned_m: float,
                        (float(vy), float(vx), float(-vz)), (float(ay), float(ax), float(-az)))
 
 
+# SYS_STATUS bits (MAV_SYS_STATUS_SENSOR): PX4's local position estimate, its arming verdict,
+# and the position sources another autopilot may report instead of an estimate bit
+SENSOR_AHRS = 0x200000
+SENSOR_PREARM_CHECK = 0x10000000
+SENSOR_POSITION_SOURCES = 0x20 | 0x40 | 0x80       # GPS, optical flow, vision position
+
+
+def estimate_ok_from_sys_status(present: int, enabled: int, health: int) -> bool:
+    """SYS_STATUS -> a valid local position estimate.
+
+    PX4 reports its estimate as the AHRS bit; an autopilot that does not mark it present is
+    judged by its position sources (GPS, flow, vision: any present, enabled and healthy)."""
+    def ok(bits: int) -> bool:
+        return bool(present & enabled & health & bits)
+    if present & SENSOR_AHRS:
+        return ok(SENSOR_AHRS)
+    return ok(SENSOR_POSITION_SOURCES)
+
+
+def armable_from_sys_status(health: int) -> bool:
+    """SYS_STATUS -> PX4's arming checks pass for the current mode."""
+    return bool(health & SENSOR_PREARM_CHECK)
+
+
 # ---------------------------------------------------------------- telemetry snapshot
 
 @dataclass
@@ -166,7 +211,10 @@ class Telemetry:
     armed: bool = False
     mode: Mode = Mode.UNKNOWN
     landed: Landed = Landed.UNKNOWN
-    local_position_ok: bool = False
+    estimate_ok: bool = False          # SYS_STATUS: a valid estimate (see the docstring)
+    armable: bool = False              # SYS_STATUS: PX4's arming checks pass
+    status_text: str = ""              # PX4's newest STATUSTEXT ("Arming denied: ...")
+    n_health: int = 0
     n_pos: int = 0
     n_att: int = 0
 
@@ -196,6 +244,7 @@ class MavlinkLink:
         self.telemetry = None
         self.offboard = None
         self.action = None
+        self.direct = None
         self._subs: list = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self._mode_listeners: list[ModeListener] = []
@@ -267,8 +316,13 @@ class MavlinkLink:
                         ("subscribe_armed", self._on_armed),
                         ("subscribe_flight_mode", self._on_mode),
                         ("subscribe_landed_state", self._on_landed),
-                        ("subscribe_health", self._on_health)):
-            self._subs.append((sub, getattr(plugin, sub)(self._guarded(fn))))
+                        ("subscribe_status_text", self._on_status_text)):
+            self._subs.append((plugin, sub, getattr(plugin, sub)(self._guarded(fn))))
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+        self.direct = MavlinkDirectAsync(self._system)   # kept: its __del__ destroys it
+        direct = self.direct._plugin
+        self._subs.append((direct, "subscribe_message", direct.subscribe_message(
+            "SYS_STATUS", self._guarded(self._on_sys_status))))
 
     def _guarded(self, handler):
         """A malformed sample is logged (three times at most) and never ends the stream."""
@@ -341,8 +395,21 @@ class MavlinkLink:
             self._ground_z_candidate = None      # landed (again): a new ground
         self.tel.landed = new
 
-    def _on_health(self, h) -> None:
-        self.tel.local_position_ok = bool(h.is_local_position_ok)
+    def _on_sys_status(self, m) -> None:
+        f = json.loads(m.fields_json)
+        present = int(f["onboard_control_sensors_present"])
+        enabled = int(f["onboard_control_sensors_enabled"])
+        health = int(f["onboard_control_sensors_health"])
+        self.tel.estimate_ok = estimate_ok_from_sys_status(present, enabled, health)
+        self.tel.armable = armable_from_sys_status(health)
+        self.tel.n_health += 1
+
+    def _on_status_text(self, st) -> None:
+        text = str(st.text)
+        self.tel.status_text = text
+        level = getattr(st.type, "name", "INFO")
+        if level not in ("DEBUG", "INFO"):
+            log.info("PX4 %s: %s", level.lower(), text)
 
     def on_mode_change(self, cb: ModeListener) -> None:
         self._mode_listeners.append(cb)
@@ -382,14 +449,27 @@ class MavlinkLink:
         return self._system is not None and self._system._system.is_connected()
 
     def local_position_valid(self, min_samples: int = 10) -> bool:
-        """A fresh, finite local position after ``min_samples`` samples.
+        """A valid estimate: PX4's health says the local position is ok, and the stream is
+        fresh and finite after ``min_samples`` samples.
 
-        PX4 streams LOCAL_POSITION_NED only while its estimate is valid, and MAVSDK's
-        ``is_local_position_ok`` comes from SYS_STATUS bits whose meaning has moved between
-        versions, so the stream itself is the test."""
+        The stream alone is no test: PX4 1.15 streams LOCAL_POSITION_NED whether its
+        estimate is valid or not (see the module docstring)."""
         p = self.tel.pos_ned_m
-        return p is not None and all(math.isfinite(v) for v in p) and \
+        return self.tel.estimate_ok and p is not None and \
+            all(math.isfinite(v) for v in p) and \
             self.odometry_age_s() < 0.5 and self.tel.n_pos >= min_samples
+
+    def not_ready_for(self) -> list[str]:
+        """What PX4 still lacks before an arming can succeed (empty: ready)."""
+        tel = self.tel
+        missing = []
+        if tel.n_health == 0:
+            missing.append("a health report (SYS_STATUS)")
+        if not self.local_position_valid():
+            missing.append("a valid local position estimate")
+        if not tel.armable:
+            missing.append("PX4's arming checks (SYS_STATUS PREARM_CHECK)")
+        return missing
 
     # ---- commands
     async def set_setpoint(self, sp: Setpoint) -> None:
@@ -416,13 +496,57 @@ class MavlinkLink:
         except Exception as e:
             raise LinkError(f"offboard start refused: {e}") from None
 
-    async def arm(self) -> None:
+    async def arm(self, *, ready_timeout_s: float = 30.0, attempts: int = 5,
+                  retry_s: float = 1.0) -> None:
+        """Arm once PX4 is ready; LinkError if it still refuses.
+
+        Waits up to ``ready_timeout_s`` for :meth:`not_ready_for` to empty (PX4's own
+        arming verdict, see the module docstring), logging what it waits for, then asks.
+        Past the wait it asks anyway: PX4's answer is the verdict. A COMMAND_DENIED or
+        BUSY answer is retried ``attempts`` times in all, ``retry_s`` apart (PX4 said
+        "Ready for takeoff!" 1-2 s after denying a cold-start arming)."""
         if self.ground_z_ned_m is None:
             self.take_ground_z()
-        try:
-            await self.action.arm()
-        except Exception as e:
-            raise LinkError(f"arming refused: {e}") from None
+        await self._wait_ready(ready_timeout_s)
+        from mavsdk.plugins.action import ActionError, ActionResult
+        retry = (ActionResult.COMMAND_DENIED, ActionResult.BUSY)
+        for attempt in range(1, attempts + 1):
+            try:
+                await self.action.arm()
+                return
+            except ActionError as e:
+                why = f"arming refused: {e.result.name}"
+                if self.tel.status_text:
+                    why += f" (PX4: {self.tel.status_text})"
+                if e.result not in retry or attempt == attempts:
+                    raise LinkError(why + (f" after {attempt} attempts" if attempt > 1
+                                           else "")) from None
+                log.warning("%s; retrying in %.3g s (%d/%d)", why, retry_s, attempt,
+                            attempts)
+            except Exception as e:
+                raise LinkError(f"arming refused: {e}") from None
+            await asyncio.sleep(retry_s)
+
+    async def _wait_ready(self, timeout_s: float, poll_s: float = 0.05) -> bool:
+        """Wait until PX4 is ready to arm (True) or ``timeout_s`` passed (False); says what
+        it waits for when it starts waiting, when that changes and every 5 s."""
+        t0 = time.monotonic()
+        said, said_at = None, -math.inf
+        while True:
+            missing = self.not_ready_for()
+            if not missing:
+                if said is not None:
+                    log.info("PX4 ready to arm after %.1f s", time.monotonic() - t0)
+                return True
+            now = time.monotonic()
+            if now - t0 >= timeout_s:
+                log.warning("PX4 not ready to arm after %.3g s (no %s); arming anyway",
+                            timeout_s, ", no ".join(missing))
+                return False
+            if missing != said or now - said_at >= 5.0:
+                log.info("arming: waiting for %s", ", ".join(missing))
+                said, said_at = missing, now
+            await asyncio.sleep(poll_s)
 
     async def takeoff(self, alt_m: float) -> None:
         try:
@@ -490,8 +614,7 @@ class MavlinkLink:
         if self._closed:
             return
         self._closed = True
-        plugin = getattr(self.telemetry, "_plugin", None)
-        for sub, handle in self._subs:
+        for plugin, sub, handle in self._subs:
             with contextlib.suppress(Exception):
                 getattr(plugin, "un" + sub)(handle)
         self._subs.clear()

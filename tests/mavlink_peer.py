@@ -25,19 +25,17 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-# PX4's custom_mode: main mode in byte 2, sub mode in byte 3 (px4_custom_mode.h)
-PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL, PX4_MAIN_POSCTL, PX4_MAIN_AUTO = 1, 2, 3, 4
-PX4_MAIN_ACRO, PX4_MAIN_OFFBOARD, PX4_MAIN_STABILIZED = 5, 6, 7
-PX4_AUTO_READY, PX4_AUTO_TAKEOFF, PX4_AUTO_LOITER, PX4_AUTO_MISSION = 1, 2, 3, 4
-PX4_AUTO_RTL, PX4_AUTO_LAND = 5, 6
+from sim_bridge.autopilot_px4like import modes as px4_modes
 
+# PX4's modes: the sim autopilot's codec (custom_mode = main << 16 | sub << 24)
+PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_MAIN_POSCTL = (
+    px4_modes.MAIN_AUTO, px4_modes.MAIN_OFFBOARD, px4_modes.MAIN_POSCTL)
+PX4_AUTO_TAKEOFF, PX4_AUTO_LOITER, PX4_AUTO_LAND = (
+    px4_modes.SUB_AUTO_TAKEOFF, px4_modes.SUB_AUTO_LOITER, px4_modes.SUB_AUTO_LAND)
+px4_custom_mode = px4_modes.px4_custom_mode
 
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    return (main << 16) | (sub << 24)
-
-
-def px4_mode_parts(custom_mode: int) -> tuple[int, int]:
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+# SYS_STATUS present/enabled: every sensor, and PX4's local position estimate (AHRS bit)
+SENSORS = 0xFFFF | mavlink2.MAV_SYS_STATUS_AHRS
 
 
 def free_udp_port() -> int:
@@ -64,6 +62,8 @@ class PeerState:
     q_ned_frd: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     rates_frd_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     landed_state: int = mavlink2.MAV_LANDED_STATE_ON_GROUND
+    # SYS_STATUS health bits: every sensor, PX4's estimate (AHRS) and its arming checks
+    sensors_health: int = SENSORS | mavlink2.MAV_SYS_STATUS_PREARM_CHECK
     # Hz of each stream (0 = off)
     rates_hz: dict[str, float] = field(default_factory=lambda: {
         "HEARTBEAT": 2.0, "LOCAL_POSITION_NED": 50.0, "ATTITUDE_QUATERNION": 50.0,
@@ -152,6 +152,10 @@ class MavPeer:
         with self.lock:
             self.state.silent = on
             self._next.clear()
+
+    def status_text(self, text: str, severity: int = mavlink2.MAV_SEVERITY_CRITICAL) -> None:
+        """One STATUSTEXT, as PX4 says "Arming denied: ..." or "Ready for takeoff!"."""
+        self._send(mavlink2.MAVLink_statustext_message(severity, text.encode()[:50]))
 
     def time_boot_ms(self) -> int:
         return int((time.monotonic() - self.t0) * 1000) & 0xFFFFFFFF
@@ -273,9 +277,9 @@ class MavPeer:
             self._send(mavlink2.MAVLink_attitude_message(
                 self.time_boot_ms(), roll, pitch, yaw, *s.rates_frd_rad_s))
         if self._due("SYS_STATUS", now):
-            sensors = 0xFFFF
             self._send(mavlink2.MAVLink_sys_status_message(
-                sensors, sensors, sensors, 300, 12000, 500, 80, 0, 0, 0, 0, 0, 0))
+                SENSORS, SENSORS, self.state.sensors_health, 300, 12000, 500, 80,
+                0, 0, 0, 0, 0, 0))
         if self._due("EXTENDED_SYS_STATE", now):
             self._send(mavlink2.MAVLink_extended_sys_state_message(
                 mavlink2.MAV_VTOL_STATE_UNDEFINED, self.state.landed_state))

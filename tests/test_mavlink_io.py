@@ -27,6 +27,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import socket
 import threading
 import time
 
@@ -37,6 +38,7 @@ from mavlink_peer import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
     PX4_MAIN_POSCTL,
+    SENSORS,
     MavPeer,
     free_udp_port,
 )
@@ -45,11 +47,16 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from snamd.frames import quat_to_rotmat, yaw_enu_to_ned, yaw_from_quat
 from snamd.mavlink_io import (
+    SENSOR_AHRS,
+    SENSOR_POSITION_SOURCES,
+    SENSOR_PREARM_CHECK,
     Landed,
     LinkError,
     MavlinkLink,
     Mode,
     StallGuard,
+    armable_from_sys_status,
+    estimate_ok_from_sys_status,
     landed_from_mavsdk,
     mode_from_mavsdk,
     odometry_from_px4,
@@ -632,7 +639,7 @@ async def test_denied_commands(rig, caplog):
                 MAV_CMD.MAV_CMD_NAV_LAND, MAV_CMD.MAV_CMD_NAV_TAKEOFF):
         peer.results[cmd] = DENIED
     with pytest.raises(LinkError) as ei:
-        await link.arm()
+        await link.arm(ready_timeout_s=0.2, attempts=1)   # no telemetry: never "ready"
     assert "arming refused" in one_line(ei.value) and "DENIED" in str(ei.value)
     with pytest.raises(LinkError) as ei:
         await link.takeoff(2.0)
@@ -670,3 +677,125 @@ async def test_stall_guard_holds_while_the_loop_is_blocked(rig):
     assert (hold.param1, hold.param2, hold.param3) == \
         (base_mode(armed=False), PX4_MAIN_AUTO, PX4_AUTO_LOITER)
     await until(lambda: link.tel.mode is Mode.HOLD, what="HOLD")
+
+
+# ------------------------------------------------ what real PX4 showed (issue 11)
+
+AHRS = mavlink2.MAV_SYS_STATUS_AHRS      # PX4's local position estimate component
+PREARM = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+GPS = mavlink2.MAV_SYS_STATUS_SENSOR_GPS
+FLOW = mavlink2.MAV_SYS_STATUS_SENSOR_OPTICAL_FLOW
+VISION = mavlink2.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+ALL_HEALTHY = SENSORS | PREARM
+NOT_ARMABLE = SENSORS                   # every sensor fine, PX4's arming checks not passed
+
+
+def test_sys_status_bits_are_the_ones_px4_sends():
+    assert (SENSOR_AHRS, SENSOR_PREARM_CHECK) == (AHRS, PREARM)
+    assert SENSOR_POSITION_SOURCES == GPS | FLOW | VISION
+
+
+@pytest.mark.parametrize("present, enabled, health, ok", [
+    (AHRS | GPS, AHRS | GPS, AHRS | GPS, True),
+    (AHRS | GPS, AHRS | GPS, GPS, False),         # PX4: estimate unhealthy, GPS fine
+    (AHRS, 0, AHRS, False),                       # present but not enabled
+    (GPS | VISION, GPS | VISION, VISION, True),   # no estimate bit: a healthy source
+    (GPS | VISION, GPS | VISION, 0, False),
+    (0, 0, 0xFFFFFFFF, False),                    # nothing present
+])
+def test_estimate_ok_from_sys_status(present, enabled, health, ok):
+    assert estimate_ok_from_sys_status(present, enabled, health) is ok
+
+
+def test_armable_is_the_prearm_check_health_bit():
+    assert armable_from_sys_status(PREARM) and not armable_from_sys_status(0xFFFF | AHRS)
+
+
+async def test_local_position_needs_a_valid_estimate_not_a_stream(rig):
+    """PX4 1.15 streams LOCAL_POSITION_NED while its estimate is still invalid."""
+    peer, link = rig
+    peer.update(sensors_health=ALL_HEALTHY & ~AHRS)
+    await connected(rig)
+    await until(lambda: link.tel.n_pos >= 20 and link.tel.n_health >= 2,
+                what="a steady stream and two health reports")
+    assert not link.tel.estimate_ok
+    assert not link.local_position_valid()
+    assert "a valid local position estimate" in link.not_ready_for()
+    peer.update(sensors_health=ALL_HEALTHY)          # EKF2 aligned
+    await until(link.local_position_valid, what="a valid estimate")
+    assert link.not_ready_for() == []
+
+
+async def test_arm_waits_for_px4_readiness_and_says_what(rig, caplog):
+    """PX4 denies arming until its checks pass; the link asks only when they have."""
+    peer, link = rig
+    peer.update(sensors_health=NOT_ARMABLE)
+    peer.results[MAV_CMD.MAV_CMD_COMPONENT_ARM_DISARM] = DENIED
+    await connected(rig)
+    await until(lambda: link.tel.n_health >= 2, what="health reports")
+    with caplog.at_level(logging.INFO, logger="snamd.mavlink"):
+        arming = asyncio.ensure_future(link.arm(ready_timeout_s=30.0, attempts=1))
+        await until(lambda: any("waiting for PX4's arming checks" in r.getMessage()
+                                for r in caplog.records), what="the wait's log line")
+        await asyncio.sleep(0.6)                     # > one SYS_STATUS period of the peer
+        assert not arming.done()
+        assert not peer.commands(MAV_CMD.MAV_CMD_COMPONENT_ARM_DISARM)   # nothing asked yet
+        peer.results.pop(MAV_CMD.MAV_CMD_COMPONENT_ARM_DISARM)
+        peer.update(sensors_health=ALL_HEALTHY)      # "Ready for takeoff!"
+        await asyncio.wait_for(arming, 10.0)
+    assert len(peer.commands(MAV_CMD.MAV_CMD_COMPONENT_ARM_DISARM)) == 1
+    await until(lambda: link.tel.armed, what="armed")
+    assert any("ready to arm" in r.getMessage() for r in caplog.records)
+
+
+async def test_arm_retries_a_denied_arming_then_succeeds(rig):
+    """PX4's checks can pass on SYS_STATUS a moment before the arming itself is allowed."""
+    peer, link = rig
+    arm_cmd = MAV_CMD.MAV_CMD_COMPONENT_ARM_DISARM
+    peer.results[arm_cmd] = DENIED
+    await connected(rig)
+
+    def allow_after_first_denial() -> None:
+        t_end = time.monotonic() + 10.0
+        while not peer.commands(arm_cmd) and time.monotonic() < t_end:
+            time.sleep(0.01)
+        peer.results.pop(arm_cmd)
+    allower = threading.Thread(target=allow_after_first_denial, daemon=True)
+    allower.start()
+    await link.arm(attempts=5, retry_s=0.2)
+    allower.join(timeout=10.0)
+    assert len(peer.commands(arm_cmd)) == 2
+    await until(lambda: link.tel.armed, what="armed")
+
+
+async def test_arm_denied_every_time_gives_up_after_its_attempts_with_px4s_reason(rig):
+    peer, link = rig
+    arm_cmd = MAV_CMD.MAV_CMD_COMPONENT_ARM_DISARM
+    peer.results[arm_cmd] = DENIED
+    await connected(rig)
+    peer.status_text("Arming denied: Resolve system health failures first")
+    await until(lambda: "Arming denied" in link.tel.status_text, what="PX4's status text")
+    with pytest.raises(LinkError) as ei:
+        await link.arm(attempts=3, retry_s=0.05)
+    msg = one_line(ei.value)
+    assert "COMMAND_DENIED" in msg and "after 3 attempts" in msg
+    assert "Resolve system health failures" in msg     # STATUSTEXT: 50 characters
+    assert len(peer.commands(arm_cmd)) == 3
+    assert not link.tel.armed
+
+
+async def test_connect_cancelled_ends_at_once_and_releases_the_port():
+    """SIGTERM while no autopilot answers: the daemon cancels connect (no 30 s wait)."""
+    port = free_udp_port()
+    link = MavlinkLink(f"udpin://127.0.0.1:{port}")
+    task = asyncio.ensure_future(link.connect(30.0))
+    await asyncio.sleep(0.3)
+    t0 = time.monotonic()
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    assert time.monotonic() - t0 < 10.0          # nowhere near the 30 s timeout
+    assert link._mavsdk is None
+    await link.close()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", port))              # the port is free again
