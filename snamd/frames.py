@@ -122,6 +122,16 @@ def wrap_pi(a: Any) -> Any:
     return np.where(np.isfinite(x), r + 0.0, np.nan)
 
 
+def wrap_pi_closed(a: float) -> float:
+    """Wrap a finite scalar to (-pi, pi] (so -pi maps to +pi): the arm angles' range."""
+    r = math.fmod(a, TWO_PI)
+    if r <= -math.pi:
+        r += TWO_PI
+    elif r > math.pi:
+        r -= TWO_PI
+    return r + 0.0
+
+
 def angle_diff(a: Any, b: Any) -> Any:
     """Shortest signed rotation from ``b`` to ``a``, in [-pi, pi)."""
     return wrap_pi(np.subtract(a, b))
@@ -156,6 +166,46 @@ def quat_multiply_tuple(p, q) -> tuple[float, float, float, float]:
             pw * qx + px * qw + py * qz - pz * qy,
             pw * qy - px * qz + py * qw + pz * qx,
             pw * qz + px * qy - py * qx + pz * qw)
+
+
+def quat_conjugate_tuple(q) -> tuple[float, float, float, float]:
+    """(w, -x, -y, -z) on a plain tuple (the per-sample edges; see quat_multiply_tuple)."""
+    return (q[0], -q[1], -q[2], -q[3])
+
+
+def quat_about_z_tuple(angle_rad: float) -> tuple[float, float, float, float]:
+    """Rotation by ``angle_rad`` about z as a plain tuple (as :func:`quat_from_yaw`)."""
+    return (math.cos(0.5 * angle_rad), 0.0, 0.0, math.sin(0.5 * angle_rad))
+
+
+def quat_twist_z(q) -> float:
+    """Angle of the twist about z of ``q`` (swing-twist decomposition), (-pi, pi].
+
+    Exact for a pure z rotation; with a small swing it is the closest rotation about z.
+    """
+    return wrap_pi_closed(2.0 * math.atan2(q[3], q[0]))
+
+
+def quat_unit_tuple(q) -> tuple[float, float, float, float] | None:
+    """``q`` normalised, as a plain tuple; None for anything but a finite 4-vector of norm
+    above 0.5 (a missing or corrupted attitude)."""
+    if q is None or len(q) != 4:
+        return None
+    vals = [float(c) for c in q]
+    n = math.sqrt(sum(c * c for c in vals))
+    if not (math.isfinite(n) and n > 0.5):
+        return None
+    return (vals[0] / n, vals[1] / n, vals[2] / n, vals[3] / n)
+
+
+def quat_nlerp_tuple(a, b, u: float) -> tuple[float, float, float, float]:
+    """Normalised linear interpolation from unit ``a`` (u = 0) to unit ``b`` (u = 1) along
+    the shorter arc; u outside [0, 1] extrapolates."""
+    if a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3] < 0.0:
+        b = (-b[0], -b[1], -b[2], -b[3])
+    q = [a[k] + u * (b[k] - a[k]) for k in range(4)]
+    n = math.sqrt(sum(c * c for c in q))
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 
 
 def quat_conjugate(q: ArrayLike) -> np.ndarray:

@@ -13,9 +13,13 @@ import yaml
 from fakes.i2c import FakeClock, make_rig
 
 from snamd.arm_calibrate import calibrate_arms, cmd_calibrate_arms, write_neutral_to_config
+from snamd.bno055 import Bno055ArmSource
 from snamd.calibration import CalibrationError
 from snamd.config import ConfigError, load_config
-from snamd.imu_arms import ArmsConfig, Bno055ArmSource, UdpArmSource, qmul, qz
+from snamd.frames import quat_about_z_tuple as qz
+from snamd.frames import quat_multiply_tuple as qmul
+from snamd.imu_arms import ArmsConfig
+from snamd.udp_arms import UdpArmSource
 
 PKT = struct.Struct("<4sHHId4f")
 LEVEL = (1.0, 0.0, 0.0, 0.0)

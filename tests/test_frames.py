@@ -336,3 +336,66 @@ def test_attitude_conversion_heading_matches_yaw_conversion(yaw_ned, pitch, roll
     assert abs(math.cos(r_e) * math.cos(p_e)) == pytest.approx(
         abs(math.cos(r_n) * math.cos(p_n)), abs=1e-9
     )
+
+
+# --------------------------------------------------------------------------- the edges' helpers
+
+
+def test_wrap_pi_closed_edges_and_agreement_with_wrap_pi():
+    assert fr.wrap_pi_closed(math.pi) == math.pi
+    assert fr.wrap_pi_closed(-math.pi) == math.pi          # the closed end is +pi
+    assert fr.wrap_pi_closed(3 * math.pi / 2) == pytest.approx(-math.pi / 2, abs=1e-15)
+    r = fr.wrap_pi_closed(-0.0)
+    assert r == 0.0 and math.copysign(1.0, r) == 1.0
+    rng = np.random.default_rng(3)
+    for x in rng.uniform(-50.0, 50.0, 2000):
+        a = fr.wrap_pi_closed(float(x))
+        assert -math.pi < a <= math.pi
+        # the same exact reduction as wrap_pi, only the end of the range differs
+        assert a == fr.wrap_pi(float(x)) or (a == math.pi and fr.wrap_pi(float(x)) == -math.pi)
+
+
+def test_wrap_pi_closed_is_the_arm_sources_former_wrap_bit_for_bit():
+    def former(a: float) -> float:       # snamd/imu_arms.py's own copy before issue 10
+        r = math.fmod(a, 2.0 * math.pi)
+        if r <= -math.pi:
+            r += 2.0 * math.pi
+        elif r > math.pi:
+            r -= 2.0 * math.pi
+        return r + 0.0
+
+    rng = np.random.default_rng(4)
+    xs = list(rng.uniform(-40.0, 40.0, 5000)) + [math.pi, -math.pi, 0.0, -0.0, 1e-300]
+    for x in xs:
+        assert fr.wrap_pi_closed(float(x)).hex() == former(float(x)).hex()
+
+
+@given(angles)
+def test_tuple_quaternions_match_the_array_ones(yaw):
+    q = tuple(float(c) for c in quat_zyx(yaw, 0.3 * math.sin(yaw), 0.2))
+    assert fr.quat_about_z_tuple(yaw) == pytest.approx(tuple(fr.quat_from_yaw(yaw)), abs=0)
+    assert fr.quat_conjugate_tuple(q) == tuple(fr.quat_conjugate(q))
+    assert fr.quat_unit_tuple(tuple(2.0 * c for c in q)) == pytest.approx(q, abs=1e-15)
+
+
+@given(angles)
+def test_twist_z_recovers_a_pure_z_rotation_and_ignores_a_small_swing(yaw):
+    assert fr.quat_twist_z(fr.quat_about_z_tuple(yaw)) == pytest.approx(
+        fr.wrap_pi_closed(yaw), abs=1e-12)
+    tilted = fr.quat_multiply_tuple(fr.quat_about_z_tuple(0.4), tuple(quat_axis_angle(E1, 0.01)))
+    assert fr.quat_twist_z(tilted) == pytest.approx(0.4, abs=1e-4)
+
+
+def test_quat_unit_tuple_refuses_what_is_not_an_attitude():
+    for bad in (None, (1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0), (0.1, 0.1, 0.1, 0.1),
+                (math.nan, 0.0, 0.0, 1.0), (math.inf, 0.0, 0.0, 0.0)):
+        assert fr.quat_unit_tuple(bad) is None
+
+
+def test_nlerp_ends_midpoint_and_shorter_arc():
+    a, b = fr.quat_about_z_tuple(0.0), fr.quat_about_z_tuple(1.0)
+    assert fr.quat_nlerp_tuple(a, b, 0.0) == pytest.approx(a, abs=1e-15)
+    assert fr.quat_nlerp_tuple(a, b, 1.0) == pytest.approx(b, abs=1e-15)
+    assert fr.quat_twist_z(fr.quat_nlerp_tuple(a, b, 0.5)) == pytest.approx(0.5, abs=1e-12)
+    neg_b = tuple(-c for c in b)                 # the same rotation: still the short way
+    assert fr.quat_twist_z(fr.quat_nlerp_tuple(a, neg_b, 0.5)) == pytest.approx(0.5, abs=1e-12)

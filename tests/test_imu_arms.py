@@ -10,25 +10,21 @@ import time
 import pytest
 from fakes.i2c import FakeBNO055, FakeClock, FakeSMBus, FakeTCA9548A, make_rig
 
+from snamd.arm_bend import arm_angle_rad, heading_offset_rad
+from snamd.arm_packet import decode_arm_packet
+from snamd.bno055 import Bno055ArmSource, decode_quaternion, validate_quaternion
 from snamd.config import ConfigError
-from snamd.frames import quat_multiply, yaw_from_quat
+from snamd.frames import quat_about_z_tuple as qz
+from snamd.frames import quat_multiply, wrap_pi_closed, yaw_from_quat
+from snamd.frames import quat_multiply_tuple as qmul
 from snamd.imu_arms import (
     ArmsConfig,
     ArmSourceError,
-    Bno055ArmSource,
     CalibStatus,
-    UdpArmSource,
-    arm_angle_rad,
     arms_config_from_dict,
-    decode_arm_packet,
-    decode_quaternion,
-    heading_offset_rad,
     make_arm_source,
-    qmul,
-    qz,
-    validate_quaternion,
-    wrap_pi_closed,
 )
+from snamd.udp_arms import UdpArmSource
 
 D = math.radians
 
@@ -532,7 +528,8 @@ def pkt(seq_no, angles, t_s=1.0, magic=b"SNAR", version=1, n=4):
 
 
 def test_packet_decode():
-    seq_no, t_s, a = decode_arm_packet(pkt(7, [0.1, None, -0.2, 0.0], t_s=12.5))
+    d = decode_arm_packet(pkt(7, [0.1, None, -0.2, 0.0], t_s=12.5))
+    seq_no, t_s, a = d.seq, d.t_s, d.angle_rad
     assert seq_no == 7 and t_s == 12.5
     assert a[0] == pytest.approx(0.1) and a[1] is None and a[2] == pytest.approx(-0.2)
     assert PKT.size == 36
@@ -624,8 +621,6 @@ def test_udp_feed_dead_arm_is_one_warning_and_recovery_is_one_line():
     """A NaN arm in the feed: after stale_after_s one 'stale' event, never per packet; a
     single NaN sample is a dropout, not a dead sensor; a valid angle again: 'recovered'."""
     import struct as _struct
-
-    from snamd.imu_arms import ArmsConfig, UdpArmSource
 
     clock = [100.0]
     src = UdpArmSource(ArmsConfig(source="udp", udp_port=1), monotonic=lambda: clock[0])
