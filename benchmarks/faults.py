@@ -38,7 +38,7 @@ RESULTS = ROOT / "benchmarks" / "results" / "faults.md"
 
 def _i2c_garbage() -> S.FaultOutcome:
     """Fault 3 at integration level: the BNO055 driver on the register-level fake bus, read
-    through the daemon's ``_arms``, with every read corrupted for 3 s (fake clock)."""
+    through the daemon's ``arms``, with every read corrupted for 3 s (fake clock)."""
     import logging
 
     from fakes.i2c import FakeClock, make_rig
@@ -63,7 +63,7 @@ def _i2c_garbage() -> S.FaultOutcome:
         pass
 
     d = Daemon(fc, notifier=SdNotifier({}), link=_NoLink(), arm_source=src, clock=clock)
-    d.t0 = clock()
+    d.ticker.t0 = clock()
     warnings: list[tuple[float, str]] = []
 
     class _Catch(logging.Handler):
@@ -81,7 +81,7 @@ def _i2c_garbage() -> S.FaultOutcome:
         while clock() < t_end:
             wake = src.step()
             if clock() >= nxt:
-                outs.append(d._arms(level, clock()))
+                outs.append(d.arms(level, clock()))
                 nxt += 0.02
             clock.t = max(clock(), min(wake, nxt, t_end))
 

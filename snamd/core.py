@@ -25,10 +25,49 @@ from .filters import make_wrench_filter, make_yaw_rate_filter
 from .frames import rot_body_to_world, wrap_2pi, yaw_from_quat
 from .fsm import AXES, FsmInput, SnamFsm
 from .mapping import make_mapper
-from .types import ArmAngles, EndReason, Odometry, Setpoint, State, StepOutput, WrenchEstimate
+from .types import (
+    ArmAngles,
+    EndReason,
+    EventKind,
+    MissionEvent,
+    Odometry,
+    Setpoint,
+    State,
+    StepOutput,
+    WrenchEstimate,
+)
 from .vehicle import VehicleGeometry
 
 _EMPTY = np.zeros((0, 3))
+
+# The state machine's event lines (snamd/fsm.py, plain text so far) by how they begin: the
+# one place an event's kind is read from its text, until fsm.py emits MissionEvents itself.
+_FSM_EVENT_KINDS = (
+    ("state ", EventKind.STATE_CHANGE),
+    ("recover attempt ", EventKind.RECOVER_ATTEMPT),
+    ("first contact at ", EventKind.CONTACT),
+    ("wall ended: pivot about ", EventKind.CORNER),
+    ("stuck: ", EventKind.GIVE_UP),
+    ("giving up ", EventKind.GIVE_UP),
+    ("loop closed after ", EventKind.LOOP_CLOSED),
+    ("touched something on the way back", EventKind.RETURN_END),
+    ("back at the safe point", EventKind.RETURN_END),
+    ("safe point not reached in time", EventKind.RETURN_END),
+)
+
+
+def fsm_event(text: str) -> MissionEvent:
+    """A state-machine event line with its kind (NOTE for a line not in the table: a log
+    line never stops a flight; test_core checks that every line fsm.py writes has one)."""
+    if isinstance(text, MissionEvent):
+        return text
+    if text.startswith("contact normal "):      # a new face, or a concave corner's
+        kind = EventKind.CORNER if text.endswith("(concave corner)") else EventKind.CONTACT
+        return MissionEvent(kind, text)
+    for prefix, kind in _FSM_EVENT_KINDS:
+        if text.startswith(prefix):
+            return MissionEvent(kind, text)
+    return MissionEvent(EventKind.NOTE, text)
 
 
 class Core:
@@ -66,21 +105,22 @@ class Core:
         self.points_total += len(pts)
         return pts
 
-    def stop(self, t_s: float, reason: EndReason = EndReason.STOPPED) -> list[str]:
+    def stop(self, t_s: float, reason: EndReason = EndReason.STOPPED) -> list[MissionEvent]:
         """End the mission from outside (pilot, signal, end of recording): hold."""
-        return self.fsm.stop(t_s, reason)
+        return [fsm_event(e) for e in self.fsm.stop(t_s, reason)]
 
     def step(self, t_s: float, odom: Odometry, arms: ArmAngles | None = None,
              armed: bool = True) -> StepOutput:
-        events: list[str] = []
+        events: list[MissionEvent] = []
         if not odom.is_finite():
             if not self.fault_active:
-                events.append("fault: non-finite odometry, holding the last setpoint")
+                events.append(MissionEvent(EventKind.ODOMETRY_FAULT, "fault: non-finite "
+                                           "odometry, holding the last setpoint"))
             self.fault_active = True
             return StepOutput(self.last_setpoint, self.fsm.state, _EMPTY, self.last_wrench,
                               events, self.fsm.end_reason)
         if self.fault_active:
-            events.append("odometry finite again, resuming")
+            events.append(MissionEvent(EventKind.ODOMETRY_BACK, "odometry finite again, resuming"))
             self.fault_active = False
         dt = 1.0 / self.cfg.control.control_rate_hz if self.t_last is None \
             else min(max(t_s - self.t_last, 1e-4), 0.5)
@@ -91,7 +131,7 @@ class Core:
         yaw = yaw_from_quat(odom.q_wb)
         rot = rot_body_to_world(yaw)
 
-        conformed = self.fsm.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
+        conformed = self.fsm.conformed
         f_world, cov_w, arm_f = self.estimator.update(t_s, odom, arms, conformed)
         f_body = rot.T @ f_world
         cov_b = rot.T @ cov_w @ rot
@@ -103,7 +143,7 @@ class Core:
         out = self.fsm.step(FsmInput(t_s, dt, pos[:2], yaw, yaw_rate_f, f_filt, guards,
                                      None if arm_f is None else arm_f.bend_rad,
                                      None if guards is None else arm_f.guard_normal_body))
-        events += out.events
+        events += [fsm_event(e) for e in out.events]
 
         # mapping hysteresis (lab code: on above f_map, off when both components < f_map_stop)
         th = self.cfg.thresholds
@@ -116,7 +156,8 @@ class Core:
         elif np.all(np.abs(f_filt) < th.f_map_stop_n):
             self.mapping_on = False
         if self.mapping_on != was:
-            events.append("mapping on" if self.mapping_on else "mapping off")
+            events.append(MissionEvent(EventKind.MAPPING,
+                                       "mapping on" if self.mapping_on else "mapping off"))
 
         new_pts = _EMPTY
         # the contact mapper maps the faces in Traversal: while pivoting on a corner the
@@ -125,7 +166,7 @@ class Core:
         map_states = (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING) \
             if self.cfg.mapping.mapper == "block" else (State.TACTILE_TRAVERSAL,)
         if self.mapping_on and out.state in map_states:
-            cn = AXES[out.contact_normal] if out.contact_normal else None
+            cn = out.contact_normal_body
             pcn = AXES[out.prev_contact_normal] if out.prev_contact_normal else None
             guard_f = arm_f.guard_f_body_n if arm_f is not None and arm_f.n_ok > 0 else None
             bends = arm_f.bend_rad if arm_f is not None else None
@@ -133,7 +174,7 @@ class Core:
                 pos_enu_m=pos, yaw_rad=yaw, f_body_n=f_filt, guard_f_body_n=guard_f,
                 bend_rad=bends, contact_normal_body=cn, corner=out.corner,
                 prev_contact_normal_body=pcn,
-                move_dir_body=AXES[out.move_dir] if out.move_dir else None,
+                move_dir_body=out.move_dir_body,
                 face_id=out.face_id,
                 guard_normal_body=arm_f.guard_normal_body if guard_f is not None else None)
             self.points_total += len(new_pts)
@@ -146,8 +187,8 @@ class Core:
                       (float(out.vel_ff_xy_m_s[0]), float(out.vel_ff_xy_m_s[1]), 0.0),
                       float(out.yaw_rate_ff_rad_s))
         self.last_setpoint = sp
-        cn_vec = tuple(AXES[out.contact_normal]) if out.contact_normal else None
-        lam_vec = tuple(AXES[out.move_dir]) if out.move_dir else None
+        cn_vec = None if out.contact_normal_body is None else tuple(out.contact_normal_body)
+        lam_vec = None if out.move_dir_body is None else tuple(out.move_dir_body)
         self.last_wrench = WrenchEstimate(
             (float(f_body[0]), float(f_body[1])), (float(f_world[0]), float(f_world[1])),
             tuple(float(v) for v in cov_b.ravel()), (float(f_filt[0]), float(f_filt[1])),

@@ -11,15 +11,18 @@ and the daemon only decides what to do with the verdict:
 * :func:`tilt_exceeded` - |roll| or |pitch| beyond the limit (the lab's code compared the
   signed angle, so a roll of -40 deg passed).
 * :class:`OdometryWatch` - when the last valid (finite) odometry is older than the timeout.
+* :func:`end_verdict` - every reason the mission loop ends a mission, from one tick's
+  :class:`LoopObservation`: go on, or (end reason, message, what the vehicle is told).
 """
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, replace
 
 from .frames import roll_pitch_from_quat
-from .types import Odometry, Setpoint
+from .types import EndReason, Odometry, Setpoint
 
 
 @dataclass(frozen=True)
@@ -143,3 +146,99 @@ class OdometryWatch:
         if age_s > self.timeout_s:
             return "stale"
         return "non-finite" if t_s - self.t_valid > self.timeout_s else None
+
+
+class VehicleAction(enum.Enum):
+    """What the vehicle is told when a mission ends (metrics.json's ``end_action``)."""
+
+    NONE = "none"    # the pilot or PX4 has it (a mode switch, a disarm): never overridden
+    HOLD = "hold"
+    LAND = "land"
+
+
+@dataclass(frozen=True)
+class EndLimits:
+    """The daemon's limits on a mission (daemon.yaml), as :func:`end_verdict` applies them."""
+
+    max_tilt_deg: float
+    odom_timeout_s: float
+    end_action: VehicleAction       # when the core ends the mission (daemon.end_action)
+    offboard_confirm_s: float = 3.0  # PX4's 1 Hz heartbeat must show OFFBOARD within this
+    down_confirm_s: float = 0.5     # disarmed or on the ground this long: the mission is over
+
+
+@dataclass(frozen=True)
+class LoopObservation:
+    """What the mission loop knows at the top of a tick, before the core is stepped."""
+
+    since_start_s: float            # wall seconds since the mission clock started
+    core_end: EndReason | None      # the core's end reason after its last step
+    stall_fired: bool               # the stall guard has left offboard (from its thread)
+    offboard: bool                  # PX4's heartbeat shows OFFBOARD now
+    seen_offboard: bool             # it has shown OFFBOARD in this mission (this tick too)
+    mode_name: str                  # PX4's flight mode, as the log says it
+    stop_request: str | None        # SIGTERM/SIGINT: why
+    armed: bool
+    down_s: float                   # how long disarmed or on the ground (0 while flying)
+    files_failed: str | None        # the first write error of the mission files
+    odometry_problem: str | None    # OdometryWatch's verdict ('stale', 'frozen', ...)
+    q_wb: tuple[float, float, float, float] | None   # attitude of finite odometry, or None
+
+
+@dataclass(frozen=True)
+class EndVerdict:
+    end_reason: EndReason | None = None   # None: the mission goes on
+    message: str = ""
+    action: VehicleAction = VehicleAction.NONE
+
+    @property
+    def go_on(self) -> bool:
+        return self.end_reason is None
+
+
+GO_ON = EndVerdict()
+
+
+def end_verdict(obs: LoopObservation, lim: EndLimits) -> EndVerdict:
+    """Whether the mission goes on, else why it ends and what the vehicle is told; the first
+    reason in this order wins:
+
+    the core's own end (its last step; the loop acts on it on the next tick) -> the stall
+    guard's Hold -> PX4 out of OFFBOARD (the pilot or a failsafe: nothing is commanded over
+    them; never shown within ``offboard_confirm_s``: Hold) -> a stop request (Hold) ->
+    disarmed or on the ground (nothing to command) -> the mission files failing (Hold) ->
+    no valid odometry (Hold) -> |roll| or |pitch| beyond ``max_tilt_deg`` (Land)."""
+    if obs.core_end is not None:
+        return EndVerdict(obs.core_end, f"mission ended: {obs.core_end.value}", lim.end_action)
+    if obs.stall_fired:          # it has asked PX4 for Hold; make sure of it
+        return EndVerdict(EndReason.FAULT, "control loop stalled: left offboard",
+                          VehicleAction.HOLD)
+    if not obs.offboard:
+        # the mode comes with PX4's 1 Hz heartbeat: right after the entry it may still
+        # show the previous mode
+        if obs.seen_offboard:
+            return EndVerdict(EndReason.STOPPED, f"flight mode changed to {obs.mode_name}: "
+                              "snamd stopped commanding; the map is kept", VehicleAction.NONE)
+        if obs.since_start_s >= lim.offboard_confirm_s:
+            return EndVerdict(EndReason.FAULT, "PX4 accepted OFFBOARD but its heartbeats did "
+                              f"not show it within {lim.offboard_confirm_s:g} s",
+                              VehicleAction.HOLD)
+    if obs.stop_request:
+        return EndVerdict(EndReason.STOPPED, obs.stop_request, VehicleAction.HOLD)
+    if obs.down_s > lim.down_confirm_s:      # disarmed (kill switch) or on the ground
+        what = "disarmed" if not obs.armed else "on the ground"
+        return EndVerdict(EndReason.STOPPED, f"the vehicle is {what}: snamd stopped "
+                          "commanding; the map is kept", VehicleAction.NONE)
+    if obs.files_failed is not None:         # a map that cannot be written is no mission
+        return EndVerdict(EndReason.FAULT, f"{obs.files_failed}: Hold (the files are valid "
+                          "up to the failure)", VehicleAction.HOLD)
+    if obs.odometry_problem is not None:
+        return EndVerdict(EndReason.FAULT, f"odometry {obs.odometry_problem} for more than "
+                          f"{lim.odom_timeout_s:g} s: Hold", VehicleAction.HOLD)
+    if obs.q_wb is not None:
+        bad, roll, pitch = tilt_exceeded(obs.q_wb, math.radians(lim.max_tilt_deg))
+        if bad:
+            return EndVerdict(EndReason.FAULT, f"tilt roll {math.degrees(roll):.1f} deg / "
+                              f"pitch {math.degrees(pitch):.1f} deg beyond "
+                              f"{lim.max_tilt_deg:g} deg: Land", VehicleAction.LAND)
+    return GO_ON

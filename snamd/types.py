@@ -34,6 +34,69 @@ class EndReason(enum.Enum):
     NOTHING_FOUND = "nothing_found"   # no contact within mission.search_radius_m of the start
 
 
+class Severity(enum.IntEnum):
+    """How loud an event is logged (the values are the logging module's levels)."""
+
+    INFO = 20
+    WARNING = 30
+
+
+class EventKind(enum.Enum):
+    """What a mission event is about; its severity follows from the kind alone. The values
+    are the kinds the flight recorder stores with each event."""
+
+    STATE_CHANGE = "state"            # the state machine entered another state
+    CONTACT = "contact"               # first contact, a new contact normal
+    CORNER = "corner"                 # a concave corner, a wall's end (pivot)
+    RECOVER_ATTEMPT = "recover_attempt"
+    GIVE_UP = "give_up"               # stuck for good: the Return to the safe point
+    RETURN_END = "return_end"         # the Return's outcome (arrived, touched, late)
+    LOOP_CLOSED = "loop_closed"
+    MAPPING = "mapping"               # mapping on / off (the force hysteresis)
+    ODOMETRY_FAULT = "odometry_fault"  # the core holds on non-finite odometry
+    ODOMETRY_BACK = "odometry_back"
+    SAFETY = "safety"                 # a setpoint-guard reaction of the daemon
+    ARMS = "arms"                     # the arm sensors report (started, back)
+    ARMS_FAULT = "arms_fault"         # an arm sensor is stale, failed or implausible
+    END = "end"                       # why the mission ended and what the vehicle was told
+    NOTE = "note"                     # any other line
+
+    @property
+    def severity(self) -> Severity:
+        return Severity.WARNING if self in _WARNING_KINDS else Severity.INFO
+
+
+# A recovery, a non-finite odometry burst the core rides out and the mission's end are the
+# method at work (INFO, as log.txt has always shown them); the daemon's safety reactions and
+# a failing arm sensor are what the operator is warned about.
+_WARNING_KINDS = frozenset({EventKind.SAFETY, EventKind.ARMS_FAULT})
+
+
+class MissionEvent(str):
+    """One line of the mission's event log: its text (a ``str``, so log.txt, metrics.json
+    and every reader of the text see the same line) and its :class:`EventKind`. Severity and
+    counts are read from the kind, never from the text."""
+
+    kind: EventKind
+
+    def __new__(cls, kind: EventKind, text: str) -> MissionEvent:
+        event = super().__new__(cls, text)
+        event.kind = kind
+        return event
+
+    def __reduce__(self):
+        return MissionEvent, (self.kind, str(self))
+
+    @property
+    def severity(self) -> Severity:
+        return self.kind.severity
+
+
+def recovery_count(events) -> int:
+    """How many recoveries a mission's ``(t_s, event)`` log holds (read from the kinds)."""
+    return sum(1 for _, e in events if e.kind is EventKind.RECOVER_ATTEMPT)
+
+
 @dataclass(frozen=True)
 class Odometry:
     """Vehicle state as the autopilot reports it, already in the core's ENU/FLU frames.
@@ -103,7 +166,7 @@ class StepOutput:
     state: State
     new_map_points: np.ndarray                      # (N, 3) world frame, metres
     wrench: WrenchEstimate
-    events: list[str] = field(default_factory=list)
+    events: list[MissionEvent] = field(default_factory=list)
     end_reason: EndReason | None = None
     contact_normal_body: tuple[float, float] | None = None  # C_n as a unit vector
     move_dir_body: tuple[float, float] | None = None        # lambda as a unit vector

@@ -1,4 +1,5 @@
-"""The daemon's pure safety checks: geofence, setpoint step cap, tilt, odometry watch."""
+"""The daemon's pure safety checks: geofence, setpoint step cap, tilt, odometry watch, and
+the verdict on every end condition of the mission loop."""
 
 from __future__ import annotations
 
@@ -8,8 +9,17 @@ import numpy as np
 import pytest
 
 from snamd.frames import quat_multiply
-from snamd.safety import OdometryWatch, SetpointGuard, tilt_exceeded
-from snamd.types import Odometry, Setpoint
+from snamd.safety import (
+    GO_ON,
+    EndLimits,
+    LoopObservation,
+    OdometryWatch,
+    SetpointGuard,
+    VehicleAction,
+    end_verdict,
+    tilt_exceeded,
+)
+from snamd.types import EndReason, Odometry, Setpoint
 
 
 def _sp(x, y, z=0.7, acc=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0)):
@@ -219,10 +229,119 @@ def test_daemon_odometry_times_are_settled_at_the_mission_start():
         tel.t_att_px4_s, tel.t_att_s, tel.t_pos_s = remote, now[0], now[0]
         tel.n_att += 1
         if k == 100:
-            d.t0, t_mission = now[0], remote
+            d.ticker.t0, t_mission = now[0], remote
         if t_mission is None:
-            d._sample_time(tel, now[0])        # what every tick of take-off and hover does
+            d.ticker.sample_time(tel, now[0])   # what every tick of take-off and hover does
         else:
-            times.append(d._odometry_time(tel, now[0]))
+            times.append(d.ticker.odometry_time(tel, now[0]))
     steps = np.diff(times[:20])
     np.testing.assert_allclose(steps, 0.02, atol=0.0011)       # the 1 ms core-time grid
+
+
+# ---------------------------------------------------------------- the mission's end verdict
+LIMITS = EndLimits(max_tilt_deg=30.0, odom_timeout_s=0.5, end_action=VehicleAction.HOLD)
+LEVEL_Q = (1.0, 0.0, 0.0, 0.0)
+
+
+def _roll_q(deg: float) -> tuple[float, float, float, float]:
+    h = math.radians(deg) / 2
+    return (math.cos(h), math.sin(h), 0.0, 0.0)
+
+
+def _pitch_q(deg: float) -> tuple[float, float, float, float]:
+    h = math.radians(deg) / 2
+    return (math.cos(h), 0.0, math.sin(h), 0.0)
+
+
+def _flying(**kw) -> LoopObservation:
+    """Mid-mission, 20 s in: OFFBOARD, armed and in the air, odometry fresh, files fine."""
+    base = dict(since_start_s=20.0, core_end=None, stall_fired=False, offboard=True,
+                seen_offboard=True, mode_name="offboard", stop_request=None, armed=True,
+                down_s=0.0, files_failed=None, odometry_problem=None, q_wb=LEVEL_Q)
+    return LoopObservation(**{**base, **kw})
+
+
+def test_a_level_flight_in_offboard_goes_on():
+    v = end_verdict(_flying(), LIMITS)
+    assert v == GO_ON and v.go_on
+
+
+def test_the_pilots_position_mode_stops_commanding_and_never_holds_over_the_pilot():
+    v = end_verdict(_flying(offboard=False, mode_name="posctl"), LIMITS)
+    assert v.end_reason == EndReason.STOPPED and v.action == VehicleAction.NONE
+    assert v.message == ("flight mode changed to posctl: snamd stopped commanding; the map "
+                         "is kept")
+    # a SIGTERM in the same tick does not put a Hold over the pilot either
+    v = end_verdict(_flying(offboard=False, mode_name="posctl", stop_request="SIGTERM"),
+                    LIMITS)
+    assert v.action == VehicleAction.NONE
+
+
+def test_offboard_not_yet_in_the_heartbeat_is_waited_for_then_held():
+    # PX4's 1 Hz heartbeat still shows the mode before the switch for up to ~1 s
+    early = _flying(since_start_s=1.2, offboard=False, seen_offboard=False, mode_name="hold")
+    assert end_verdict(early, LIMITS).go_on
+    late = _flying(since_start_s=3.0, offboard=False, seen_offboard=False, mode_name="hold")
+    v = end_verdict(late, LIMITS)
+    assert v.end_reason == EndReason.FAULT and v.action == VehicleAction.HOLD
+    assert "did not show it within 3 s" in v.message
+    # while waiting for the heartbeat, the other conditions still end the mission
+    v = end_verdict(_flying(since_start_s=1.2, offboard=False, seen_offboard=False,
+                            q_wb=_roll_q(45.0)), LIMITS)
+    assert v.action == VehicleAction.LAND
+
+
+def test_a_stalled_loop_is_a_fault_even_after_the_guard_left_offboard():
+    # the stall guard's Hold took PX4 out of OFFBOARD: a fault, not the pilot's switch
+    v = end_verdict(_flying(stall_fired=True, offboard=False, mode_name="hold"), LIMITS)
+    assert v.end_reason == EndReason.FAULT and v.action == VehicleAction.HOLD
+    assert v.message == "control loop stalled: left offboard"
+
+
+def test_a_stop_request_holds_and_says_which_signal():
+    v = end_verdict(_flying(stop_request="SIGTERM"), LIMITS)
+    assert (v.end_reason, v.message, v.action) == (EndReason.STOPPED, "SIGTERM",
+                                                   VehicleAction.HOLD)
+
+
+@pytest.mark.parametrize(("armed", "what"), [(False, "disarmed"), (True, "on the ground")])
+def test_disarmed_or_landed_for_more_than_half_a_second_ends_without_a_command(armed, what):
+    assert end_verdict(_flying(armed=armed, down_s=0.4), LIMITS).go_on   # a bounce
+    v = end_verdict(_flying(armed=armed, down_s=0.6), LIMITS)
+    assert v.end_reason == EndReason.STOPPED and v.action == VehicleAction.NONE
+    assert v.message.startswith(f"the vehicle is {what}: snamd stopped commanding")
+
+
+def test_a_full_disk_holds():
+    v = end_verdict(_flying(files_failed="map file: [Errno 28] No space left on device"),
+                    LIMITS)
+    assert v.end_reason == EndReason.FAULT and v.action == VehicleAction.HOLD
+    assert v.message.endswith(": Hold (the files are valid up to the failure)")
+
+
+def test_stale_odometry_holds_and_says_the_timeout():
+    v = end_verdict(_flying(odometry_problem="stale", q_wb=None), LIMITS)
+    assert v.end_reason == EndReason.FAULT and v.action == VehicleAction.HOLD
+    assert v.message == "odometry stale for more than 0.5 s: Hold"
+
+
+@pytest.mark.parametrize("q", [_roll_q(31.0), _roll_q(-31.0), _pitch_q(31.0), _pitch_q(-31.0)])
+def test_a_tilt_of_31_deg_lands(q):
+    v = end_verdict(_flying(q_wb=q), LIMITS)
+    assert v.end_reason == EndReason.FAULT and v.action == VehicleAction.LAND
+    assert "31.0 deg" in v.message and v.message.endswith("beyond 30 deg: Land")
+
+
+def test_a_tilt_of_29_deg_goes_on():
+    assert end_verdict(_flying(q_wb=_roll_q(29.0)), LIMITS).go_on
+    assert end_verdict(_flying(q_wb=_pitch_q(-29.0)), LIMITS).go_on
+
+
+@pytest.mark.parametrize("action", list(VehicleAction))
+def test_the_cores_end_takes_the_configured_action_and_wins_over_later_reasons(action):
+    lim = EndLimits(max_tilt_deg=30.0, odom_timeout_s=0.5, end_action=action)
+    # the loop closed on the last step; a SIGTERM and a tilt arrive on the next tick
+    v = end_verdict(_flying(core_end=EndReason.LOOP_CLOSED, stop_request="SIGTERM",
+                            q_wb=_roll_q(40.0)), lim)
+    assert (v.end_reason, v.message, v.action) == (EndReason.LOOP_CLOSED,
+                                                   "mission ended: loop_closed", action)

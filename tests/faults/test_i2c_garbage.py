@@ -2,7 +2,7 @@
 core as angles, and a dead arm IMU is one warning in the daemon's log.
 
 Integration level: :class:`snamd.imu_arms.Bno055ArmSource` on the register-level fake bus
-(tests/fakes/i2c.py, on a fake clock), read through the daemon's own ``Daemon._arms`` (the
+(tests/fakes/i2c.py, on a fake clock), read through the daemon's own ``Daemon.arms`` (the
 code that turns the source's events into log lines and hands the angles to the core).
 test_imu_arms.py covers single corrupted reads; here the bus is corrupted for long
 stretches, and every angle that comes out is checked against the true bend.
@@ -34,13 +34,13 @@ TOL_DEG = 0.05                          # int16 quantisation of the fake's quate
 
 
 class _NoLink:
-    """The daemon's link is never touched by ``_arms``."""
+    """The daemon's link is never touched by ``Daemon.arms``."""
 
 
 def _daemon(src, clock) -> Daemon:
     fc = daemon_config_from_dict({"daemon": {"mode": "sim"}, "arms": {"source": "bno055"}})
     d = Daemon(fc, notifier=SdNotifier({}), link=_NoLink(), arm_source=src, clock=clock)
-    d.t0 = clock()
+    d.ticker.t0 = clock()
     return d
 
 
@@ -56,13 +56,13 @@ def _rig(cfg: ArmsConfig | None = None, seed: int = 0):
 
 
 def _fly(d: Daemon, src, clock, seconds: float, seen: list, every: float = 0.02) -> None:
-    """The worker on the fake clock and the daemon's ``_arms`` at 50 Hz; every output kept."""
+    """The worker on the fake clock and the daemon's ``arms`` at 50 Hz; every output kept."""
     t_end = clock() + seconds
     next_tick = clock()
     while clock() < t_end:
         wake = src.step()
         if clock() >= next_tick:
-            seen.append(d._arms(LEVEL, clock()))
+            seen.append(d.arms(LEVEL, clock()))
             next_tick += every
         target = min(wake, next_tick, t_end)
         if target > clock():
