@@ -30,21 +30,18 @@ from sim_bridge.arm_feed import (
     decode_arm_packet,
     encode_arm_packet,
 )
-from sim_bridge.mavlink_autopilot import (
+from sim_bridge.autopilot_px4like.modes import (
     MAIN_AUTO,
     MAIN_OFFBOARD,
     MAIN_POSCTL,
     SUB_AUTO_LAND,
     SUB_AUTO_LOITER,
-    AutopilotOptions,
-    SimMavlinkAutopilot,
     decode_px4_custom_mode,
-    euler_zyx,
-    parse_host_port,
     px4_custom_mode,
     px4_mode_name,
-    quat_enu_flu_to_ned_frd_tuple,
 )
+from sim_bridge.autopilot_px4like.telemetry import euler_zyx, quat_enu_flu_to_ned_frd_tuple
+from sim_bridge.mavlink_autopilot import AutopilotOptions, SimMavlinkAutopilot, parse_host_port
 from snamd.frames import (
     enu_to_ned,
     flu_to_frd,
@@ -418,11 +415,12 @@ def test_arming_denied_in_the_air_and_takeoff_denied_disarmed(make_sim):
     assert ap.landed_state == M.MAV_LANDED_STATE_ON_GROUND
 
 
-def test_offboard_needs_a_stream_moves_north_and_falls_back_to_hold(make_sim):
+def test_offboard_needs_a_stream_moves_north_and_on_loss_goes_position_then_lands(make_sim):
     # 1x: PX4's rules themselves are under test, and at 5x a 0.1 s stall of this process
     # is the entry rule's 0.5 s gap and 0.2 s the 1 s loss
     ap, peer = make_sim(speed=1.0)
     take_off(ap, peer)
+    set_param(peer, "COM_FAIL_ACT_T", 2.0)     # PX4's 5 s hold before the no-RC landing
     offboard = (M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAIN_OFFBOARD, 0)
     assert peer.command(*offboard).result == M.MAV_RESULT_DENIED
     assert peer.mode() == (MAIN_AUTO, SUB_AUTO_LOITER)
@@ -441,10 +439,11 @@ def test_offboard_needs_a_stream_moves_north_and_falls_back_to_hold(make_sim):
     st = ap.status()
     assert st["y_enu_m"] > 0.85 and abs(st["x_enu_m"]) < 0.05     # north = +y in ENU
     wait_until(lambda: abs(ap.status()["yaw_enu_rad"] - math.pi / 2) < 0.05, what="yaw north")
-    # stop streaming: COM_OF_LOSS_T (1 s sim) later -> Hold + STATUSTEXT, and it stays
+    # stop streaming: COM_OF_LOSS_T (1 s sim) later -> COM_OBL_RC_ACT 0: Position mode +
+    # STATUSTEXT, as PX4 1.15 does (about 1.05 s after the last setpoint)
     mark = peer.mark()
     peer.stop_stream()
-    wait_until(lambda: ap.mode_name == "AUTO.LOITER", what="offboard loss failsafe")
+    wait_until(lambda: ap.mode_name == "POSCTL", what="offboard loss failsafe")
     (t_last_sp, t_loss), = ap.offboard_losses
     # COM_OF_LOSS_T, checked once per chunk of physics: a chunk is at most 0.05 s wall of
     # sim time when the loop catches up after a stall, 4 ms wall otherwise
@@ -452,10 +451,49 @@ def test_offboard_needs_a_stream_moves_north_and_falls_back_to_hold(make_sim):
     txt = peer.wait_type("STATUSTEXT", lambda m: "offboard" in m.text.lower(), since=mark)
     assert txt.severity == M.MAV_SEVERITY_WARNING
     held = peer.wait_type("LOCAL_POSITION_NED", since=peer.mark())
-    assert held.x > 0.85
-    t1 = ap.t_s
-    wait_until(lambda: ap.t_s - t1 > 1.0, what="1 s sim")
-    assert peer.mode() == (MAIN_AUTO, SUB_AUTO_LOITER)
+    assert held.x > 0.85 and held.z == pytest.approx(0.65, abs=0.01)
+    assert peer.mode() == (MAIN_POSCTL, 0)
+    # no RC input (nobody switched the mode with sticks): COM_FAIL_ACT_T later it lands
+    # where it held and disarms on touchdown, as PX4 does with no RC
+    wait_until(lambda: ap.mode_name == "AUTO.LAND", what="the no-RC landing")
+    t_land = ap.t_s
+    assert 2.0 <= t_land - t_loss < 2.0 + 0.05 * ap.opts.speed + ap.dt
+    wait_until(lambda: not ap.armed, what="disarm on touchdown")
+    assert ap.landed_state == M.MAV_LANDED_STATE_ON_GROUND
+    # 0.7 m above the ground at MPC_LAND_SPEED 0.5 m/s
+    assert ap.t_s - t_land == pytest.approx(1.4, abs=0.1)
+    st = ap.status()
+    assert st["y_enu_m"] > 0.85 and abs(st["x_enu_m"]) < 0.05
+
+
+def set_int_param(peer: Peer, name: str, value: int) -> None:
+    """PARAM_SET of an INT32 parameter, PX4's byte-wise way (the int's bytes as a float)."""
+    wire = struct.unpack("<f", struct.pack("<i", value))[0]
+    mark = peer.mark()
+    peer.send(peer.mav.param_set_encode(1, 1, name.encode(), wire, M.MAV_PARAM_TYPE_INT32))
+    pv = peer.wait_type("PARAM_VALUE", lambda m: m.param_id == name, since=mark)
+    assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == value
+
+
+@pytest.mark.parametrize("action, mode", [(5, "AUTO.LOITER"), (4, "AUTO.LAND")])
+def test_offboard_loss_action_follows_com_obl_rc_act(make_sim, action, mode):
+    ap, peer = make_sim()
+    set_int_param(peer, "COM_OBL_RC_ACT", action)
+    take_off(ap, peer)
+    peer.start_stream(0.0, 0.0, 0.65, 0.0)
+    enter_offboard(ap, peer, loss_s=2.0)
+    peer.stop_stream()
+    wait_until(lambda: ap.mode_name != "OFFBOARD", what="offboard loss failsafe")
+    assert ap.mode_name == mode and len(ap.offboard_losses) == 1
+    if action == 5:                      # Hold: the vehicle stays in the air, armed
+        t1 = ap.t_s
+        wait_until(lambda: ap.t_s - t1 > 6.0, what="6 s sim")
+        assert ap.mode_name == "AUTO.LOITER" and ap.armed
+        assert ap.landed_state == M.MAV_LANDED_STATE_IN_AIR
+    else:
+        wait_until(lambda: not ap.armed, what="disarm on touchdown")
+
+
 
 
 def test_offboard_velocity_and_height_setpoints(make_sim):

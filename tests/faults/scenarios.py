@@ -387,7 +387,7 @@ def disk_full(out: Path, mount: Path, *, fill_at_s: float | None = None,
 def sigkill(out: Path, *, inject_at_s: float = 12.0, max_time_s: float = 40.0
             ) -> FaultOutcome:
     """``kill -9`` of the daemon mid-mission: files valid, at most ~1 s of points lost,
-    the autopilot's offboard-loss failsafe holds."""
+    the autopilot's offboard-loss failsafe holds (Position mode, COM_OBL_RC_ACT 0)."""
     o = FaultOutcome("SIGKILL of the daemon", f"kill -9 at t={inject_at_s:g} s")
     run = start(out, max_time_s=max_time_s)
     try:
@@ -396,15 +396,15 @@ def sigkill(out: Path, *, inject_at_s: float = 12.0, max_time_s: float = 40.0
         assert run.dm is not None
         os.kill(run.dm.pid, signal.SIGKILL)
         run.dm.wait(30.0)
-        line = wait_autopilot_line(run, r"-> AUTO\.LOITER \(offboard loss\)", 20.0)
+        line = wait_autopilot_line(run, r"-> POSCTL \(offboard loss\)", 20.0)
         o.rc = run.wait(30.0)
     finally:
         run.stop_autopilot()
     _collect(o, run)
     o.t_autopilot_reaction = first_time(autopilot_lines(run),
-                                        r"-> AUTO\.LOITER \(offboard loss\)", o.t_inject)
-    o.reaction = "autopilot: offboard loss -> Hold (COM_OF_LOSS_T)" if line else \
-        "autopilot did not hold"
+                                        r"-> POSCTL \(offboard loss\)", o.t_inject)
+    o.reaction = "autopilot: offboard loss -> Position (COM_OF_LOSS_T, COM_OBL_RC_ACT 0)" \
+        if line else "autopilot did not hold"
     from snamd.recorder import RecordingError, read_recording
     from snamd.replay import replay
 

@@ -1,10 +1,11 @@
 """Fault 8 end to end: the daemon is killed with SIGKILL mid-mission.
 
 Nothing of the daemon runs after the kill (MAVSDK dies with the process, so its setpoint
-re-send stops too): the autopilot's own offboard-loss failsafe (COM_OF_LOSS_T) must hold
-the vehicle, and the files the daemon streamed must be valid: map.ply a prefix of what the
-core produced (a replay of the recording, ``final_flush=False``), losing at most the last
-flush interval (1 s) of points.
+re-send stops too): the autopilot's own offboard-loss failsafe (COM_OF_LOSS_T, then
+COM_OBL_RC_ACT 0: Position mode, as PX4 1.15) must hold the vehicle, and the files the
+daemon streamed must be valid: map.ply a prefix of what the core produced (a replay of
+the recording, ``final_flush=False``), losing at most the last flush interval (1 s) of
+points.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ def killed(tmp_path_factory):
 
 def test_autopilot_failsafe_holds_after_the_kill(killed):
     assert killed.rc == -9
-    assert "OFFBOARD -> AUTO.LOITER (offboard loss)" in killed.autopilot_log
+    assert "OFFBOARD -> POSCTL (offboard loss)" in killed.autopilot_log
     # COM_OF_LOSS_T is 1 s of sim time (0.33 s wall at 3x) after the last setpoint
     assert 0.0 < killed.autopilot_latency_s < 1.5
     assert "offboard setpoints lost" in killed.autopilot_log
