@@ -59,6 +59,7 @@ FILE_TIERS: dict[str, str] = {
     "test_signals.py": "e2e",
     "test_docker.py": "e2e",
     "test_arm64.py": "e2e",
+    "test_px4.py": "e2e",
 }
 
 

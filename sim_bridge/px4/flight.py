@@ -1,0 +1,132 @@
+"""One snamd mission against real PX4 SITL: PX4 (SIH) started, the daemon flown, both ended.
+
+``fly(build, out)`` starts PX4 with :class:`sim_bridge.px4.launcher.Px4Sitl`, runs
+``snamd run`` in sim mode on PX4's companion port (the daemon arms once PX4 is ready, takes
+off, enters OFFBOARD and flies the mission), waits for the daemon to end, then stops PX4.
+SIH has no walls and no arm feed: the mission is the empty world's (``arms.source: none``,
+the force estimate from PX4's own odometry), flown until ``max_time_s``.
+
+:func:`free_air_force` reads the daemon's trajectory.csv: the magnitude of the filtered
+force estimate while nothing can be touched, against f_0 (``thresholds.f_contact_n``).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from snamd.types import State
+
+from .launcher import READY_FOR_TAKEOFF, STARTUP_DONE, Px4Sitl
+
+# a simulation shares the machine with everything else: the demo's tolerances, not the
+# drone's 0.2 s (sim_bridge.demo keeps the same figures)
+ODOM_TIMEOUT_S = 0.5
+LOOP_STALL_S = 0.35
+# the states the FSM enters only on a contact (trajectory.csv's state_name)
+CONTACT_STATES = (State.TACTILE_TURNING.name, State.TACTILE_TRAVERSAL.name, State.RECOVER.name)
+
+
+def px4_daemon_config(companion_url: str, *, max_time_s: float,
+                      user: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The daemon's config for a PX4 SIH flight: sim mode on PX4's companion link, no arm
+    feed, the mission bounded in time."""
+    data = dict(user or {})
+    d = dict(data.get("daemon") or {})
+    d.setdefault("odom_timeout_s", ODOM_TIMEOUT_S)
+    d.setdefault("loop_stall_s", LOOP_STALL_S)
+    d.setdefault("local_position_timeout_s", 120.0)    # EKF2 aligns ~35 s after boot
+    d.update({"mode": "sim", "connection": companion_url, "time_scale": 1.0})
+    data["daemon"] = d
+    data["arms"] = {"source": "none"}
+    m = dict(data.get("mission") or {})
+    m["max_time_s"] = float(max_time_s)
+    data["mission"] = m
+    return data
+
+
+@dataclass
+class FlightResult:
+    rc: int | None
+    out: Path
+    px4_ready_s: float | None          # launch -> "Ready for takeoff!" (None: not seen)
+    daemon_lines: list[str] = field(default_factory=list)
+    px4_lines: list[str] = field(default_factory=list)
+    px4_rc: int | None = None
+
+
+def fly(build: Path, out: Path, *, max_time_s: float = 30.0, timeout_s: float = 300.0,
+        user_config: dict[str, Any] | None = None, quiet: bool = True) -> FlightResult:
+    """PX4 SIH + ``snamd run``; PX4 is stopped whatever happens."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    px4 = Px4Sitl(build)
+    px4.start()
+    dm = None
+    lines: list[str] = []
+    ready = None
+    try:
+        px4.wait_for(STARTUP_DONE, 60.0)
+        cfg = px4_daemon_config(px4.companion_url, max_time_s=max_time_s, user=user_config)
+        cfg_path = out / "daemon.yaml"
+        cfg_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        dm = subprocess.Popen([sys.executable, "-m", "snamd.cli", "run", "--config",
+                               str(cfg_path), "--mission-dir", str(out)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
+                              process_group=0)
+        t_end = time.monotonic() + timeout_s
+        assert dm.stdout is not None
+        for raw in dm.stdout:
+            line = raw.decode(errors="replace").rstrip()
+            lines.append(line)
+            if not quiet:
+                print(line, flush=True)
+            if time.monotonic() > t_end:
+                break
+        try:
+            rc = dm.wait(max(1.0, t_end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            dm.terminate()
+            rc = dm.wait(15.0)
+        ready = px4.first(READY_FOR_TAKEOFF)
+    finally:
+        if dm is not None and dm.poll() is None:
+            dm.kill()
+            dm.wait(5.0)
+        px4_rc = px4.stop()
+        (out / "px4.log").write_text("\n".join(px4.log_lines) + "\n")
+        (out / "daemon.log.txt").write_text("\n".join(lines) + "\n")
+    return FlightResult(rc, out, ready, lines, list(px4.log_lines), px4_rc)
+
+
+def free_air_force(trajectory_csv: Path, *,
+                   states: tuple[str, ...] = (State.EXPLORATION.name,)) -> dict[str, float]:
+    """|filtered force estimate| (N) over the rows in ``states``: n, p50, p99, max; and how
+    many rows were in a contact state."""
+    mags, contact_rows = [], 0
+    with open(trajectory_csv, newline="") as f:
+        for row in csv.DictReader(f):
+            name = row["state_name"]
+            if name in CONTACT_STATES:
+                contact_rows += 1
+            if name in states:
+                fx, fy = float(row["f_filt_x_body_n"]), float(row["f_filt_y_body_n"])
+                if math.isfinite(fx) and math.isfinite(fy):
+                    mags.append(math.hypot(fx, fy))
+    a = np.asarray(mags)
+    if a.size == 0:
+        return {"n": 0, "contact_rows": contact_rows}
+    return {"n": int(a.size), "p50_n": float(np.percentile(a, 50)),
+            "p99_n": float(np.percentile(a, 99)), "max_n": float(a.max()),
+            "contact_rows": contact_rows}
