@@ -26,7 +26,7 @@ from snamd.core import Core
 from snamd.frames import rot_world_to_body
 from snamd.map_writer import PlyMapWriter
 from snamd.mission_log import TrajectoryLog, write_metrics, write_plot
-from snamd.types import EndReason, State
+from snamd.types import EndReason, MissionEvent, State, recovery_count
 
 from .metrics import compute_mission_metrics
 from .plant import Plant
@@ -39,7 +39,7 @@ class SimResult:
     metrics: dict[str, Any]
     end_reason: EndReason | None
     map_points: np.ndarray
-    events: list[tuple[float, str]]
+    events: list[tuple[float, MissionEvent]]
     log: TrajectoryLog
 
 
@@ -101,7 +101,7 @@ def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: 
         from snamd.recorder import sim_recorder_factory
         recorder_factory = sim_recorder_factory(world, seed)
     recorder = recorder_factory(out, cfg) if recorder_factory else None
-    events: list[tuple[float, str]] = []
+    events: list[tuple[float, MissionEvent]] = []
     all_pts: list[np.ndarray] = []
     t0 = sim.state().t_s
     first_touch_t: float | None = None
@@ -171,7 +171,7 @@ def run_sim(world, cfg: SnamConfig, out_dir: str | Path, *, sim_cfg=None, seed: 
         extra={
             "first_true_touch_s": first_touch_t,
             "first_traversal_s": first_traversal_t,
-            "recoveries": sum(1 for _, e in events if e.startswith("recover attempt")),
+            "recoveries": recovery_count(events),
             "events": [f"{t:.2f} {e}" for t, e in events][:500],
             "arm_neutral_deg": list(cfg.vehicle.arm_neutral_deg),
             "config": config_to_dict(cfg),

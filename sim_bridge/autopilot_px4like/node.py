@@ -135,6 +135,7 @@ class SimMavlinkAutopilot:
         # ---- the parts
         self.params = P.defaults()
         self.params["MIS_TAKEOFF_ALT"] = float(opts.takeoff_alt_m)
+        self.param_server = P.ParamServer(self.params, self._send, self._mav_tx)
         self.faults = Faults()
         self.commander = Commander(
             self.plant, self.params, opts.takeoff_alt_m,
@@ -356,14 +357,13 @@ class SimMavlinkAutopilot:
                 log.info("SET_MODE -> %s (%s)", _result_name(res), why)
         elif mtype == "PARAM_REQUEST_LIST":
             if ours:
-                for i, name in enumerate(P.NAMES):
-                    self._send_param(name, i)
+                self.param_server.on_request_list()
         elif mtype == "PARAM_REQUEST_READ":
             if ours:
-                self._on_param_read(m)
+                self.param_server.on_request_read(m)
         elif mtype == "PARAM_SET":
             if ours:
-                self._on_param_set(m)
+                self.param_server.on_set(m)
         elif mtype == "PING" and m.target_system == 0 and not self._mav_silent():
             self._send(self._mav_tx.ping_encode(m.time_usec, m.seq, m.get_srcSystem(),
                                                 m.get_srcComponent()))
@@ -415,36 +415,6 @@ class SimMavlinkAutopilot:
             tel.send_protocol_version()
             return _M.MAV_RESULT_ACCEPTED, "sent"
         return _M.MAV_RESULT_UNSUPPORTED, "not emulated"
-
-    # ================================================================== parameters
-    def _send_param(self, name: str, index: int) -> None:
-        self._send(self._mav_tx.param_value_encode(
-            name.encode("ascii"), P.to_wire(name, self.params[name]), P.PARAMS[name][0],
-            len(P.NAMES), index))
-
-    def _on_param_read(self, m: Any) -> None:
-        pid = P.param_id(m.param_id)
-        if m.param_index >= 0:
-            if m.param_index < len(P.NAMES):
-                self._send_param(P.NAMES[m.param_index], m.param_index)
-            return
-        if pid in self.params:
-            self._send_param(pid, P.NAMES.index(pid))
-        else:
-            log.debug("PARAM_REQUEST_READ of unknown %r ignored", pid)
-
-    def _on_param_set(self, m: Any) -> None:
-        pid = P.param_id(m.param_id)
-        if pid not in self.params:
-            log.info("PARAM_SET of unknown %r ignored", pid)
-            return
-        v = P.from_wire(pid, m.param_value)
-        if not math.isfinite(v):
-            log.warning("PARAM_SET %s to a non-finite value ignored", pid)
-        else:
-            self.params[pid] = v
-            log.info("param %s = %g", pid, v)
-        self._send_param(pid, P.NAMES.index(pid))
 
     # ================================================================== control channel
     def _receive_control(self) -> None:

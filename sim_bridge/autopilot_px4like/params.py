@@ -2,11 +2,16 @@
 
 PARAM_VALUE / PARAM_SET carry every value in a float field; PX4 puts an INT32's four
 bytes there as they are (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE).
+:class:`ParamServer` answers PARAM_REQUEST_LIST, PARAM_REQUEST_READ and PARAM_SET.
 """
 
 from __future__ import annotations
 
+import logging
+import math
 import struct
+from collections.abc import Callable
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -28,6 +33,8 @@ PARAMS: dict[str, tuple[int, float]] = {
     "NAV_DLL_ACT": (INT32, 0),
 }
 NAMES = list(PARAMS)
+
+log = logging.getLogger("sim_bridge.mavlink_autopilot")
 
 
 def defaults() -> dict[str, float]:
@@ -53,3 +60,45 @@ def param_id(raw: bytes | str) -> str:
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", errors="replace")
     return str(raw).split("\x00", 1)[0].strip()
+
+
+class ParamServer:
+    """The parameter protocol over ``values`` (name -> value, changed by PARAM_SET)."""
+
+    def __init__(self, values: dict[str, float], send: Callable[[Any], None], mav: Any):
+        self.values = values
+        self._send = send
+        self._mav = mav
+
+    def send_value(self, name: str) -> None:
+        self._send(self._mav.param_value_encode(
+            name.encode("ascii"), to_wire(name, self.values[name]), PARAMS[name][0],
+            len(NAMES), NAMES.index(name)))
+
+    def on_request_list(self) -> None:
+        for name in NAMES:
+            self.send_value(name)
+
+    def on_request_read(self, m: Any) -> None:
+        if m.param_index >= 0:
+            if m.param_index < len(NAMES):
+                self.send_value(NAMES[m.param_index])
+            return
+        pid = param_id(m.param_id)
+        if pid in self.values:
+            self.send_value(pid)
+        else:
+            log.debug("PARAM_REQUEST_READ of unknown %r ignored", pid)
+
+    def on_set(self, m: Any) -> None:
+        pid = param_id(m.param_id)
+        if pid not in self.values:
+            log.info("PARAM_SET of unknown %r ignored", pid)
+            return
+        v = from_wire(pid, m.param_value)
+        if not math.isfinite(v):
+            log.warning("PARAM_SET %s to a non-finite value ignored", pid)
+        else:
+            self.values[pid] = v
+            log.info("param %s = %g", pid, v)
+        self.send_value(pid)
