@@ -8,7 +8,7 @@ or a rest angle beyond the stop). It also refuses when the vehicle moves (body r
 autopilot's attitude is missing, or when a BNO055's gyroscope is not calibrated.
 
 With the BNO055 source the rest angle is *defined* by its heading alignment (see
-snamd/imu_arms.py: a level vehicle cannot separate the IMU's own heading reference from the
+snamd/arm_bend.py: a level vehicle cannot separate the IMU's own heading reference from the
 arm's rest angle), so on the drone this mainly checks that the arms are still, alive and
 calibrated, and measures the drift since the alignment; with an absolute source (the sim's
 feed, an encoder) it measures the rest angles themselves.

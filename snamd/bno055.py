@@ -58,7 +58,7 @@ from .imu_arms import (
     Quat,
     oserror_text,
 )
-from .types import ArmAngles
+from .types import ArmAngles, MissionEvent
 
 log = logging.getLogger(__name__)
 
@@ -201,7 +201,7 @@ class Bno055ArmSource(ArmEventLog):
         self._wait = wait if wait is not None else self._stop.wait
         self._run_thread = run_thread
         self._lock = threading.Lock()
-        self._events: deque[str] = deque(maxlen=1000)
+        self._events: deque[MissionEvent] = deque(maxlen=1000)
         self._reported: set[str] = set()
         self._bus: Any = None
         self._selected: int | None = None
@@ -271,7 +271,7 @@ class Bno055ArmSource(ArmEventLog):
                 wake = self.step()
             except Exception as e:  # the worker must not die silently; keep serving
                 log.exception("arm IMU worker")
-                self._event(f"arm IMU worker: unexpected {type(e).__name__}: {e}; continuing")
+                self._fault(f"arm IMU worker: unexpected {type(e).__name__}: {e}; continuing")
                 wake = self._mono() + 0.1
             delay = wake - self._mono()
             if delay > 0.0:
@@ -321,7 +321,7 @@ class Bno055ArmSource(ArmEventLog):
                 arm.last_error = msg
             if msg != arm.last_init_error:
                 arm.last_init_error = msg
-                self._event(f"{arm.label}: initialisation failed: {msg}; retrying every "
+                self._fault(f"{arm.label}: initialisation failed: {msg}; retrying every "
                             f"{self.cfg.reinit_backoff_s:g} s; the wrench estimator runs "
                             "without this arm (odometry-only for it)")
             return
@@ -479,7 +479,7 @@ class Bno055ArmSource(ArmEventLog):
             arm.stale_since = now
             arm.prev_q = None
             arm.state, arm.wake_s = "backoff", now + self.cfg.reinit_backoff_s
-            self._event(f"{arm.label}: stale after {n} failed reads: {err}; the wrench "
+            self._fault(f"{arm.label}: stale after {n} failed reads: {err}; the wrench "
                         "estimator degrades to odometry-only for it; re-initialising every "
                         f"{self.cfg.reinit_backoff_s:g} s")
 
@@ -499,7 +499,7 @@ class Bno055ArmSource(ArmEventLog):
         n_ok = sum(a.ok for a in self.arms)
         if self._any_ok_before and n_ok == 0:
             self._degraded = True
-            self._event("all arm IMUs stale: the wrench estimator runs on odometry only")
+            self._fault("all arm IMUs stale: the wrench estimator runs on odometry only")
         elif self._degraded and n_ok > 0:
             self._degraded = False
             self._event(f"arm IMUs back: {n_ok} of {self.n_arms} delivering; the wrench "
@@ -542,7 +542,7 @@ class Bno055ArmSource(ArmEventLog):
             if now_s - t_s > self.cfg.stale_after_s:
                 if not arm.age_flag:
                     arm.age_flag = True
-                    self._event(f"{arm.label}: no sample for {now_s - t_s:.2f} s (I2C worker "
+                    self._fault(f"{arm.label}: no sample for {now_s - t_s:.2f} s (I2C worker "
                                 "stalled?); odometry-only for it until it is back")
                 out.append(None)
                 continue
@@ -561,7 +561,7 @@ class Bno055ArmSource(ArmEventLog):
                 self.counters["implausible"] += 1
                 if not arm.implausible_flag:
                     arm.implausible_flag = True
-                    self._event(f"{arm.label}: implausible angle {math.degrees(d):+.1f} deg "
+                    self._fault(f"{arm.label}: implausible angle {math.degrees(d):+.1f} deg "
                                 f"from neutral (stop at +-{math.degrees(self.range_rad):g}); "
                                 "ignored until plausible again")
                 out.append(None)

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
 
 from .config import ConfigError, build_dataclass, choice, num, seq
-from .types import ArmAngles
+from .types import ArmAngles, EventKind, MissionEvent
 
 log = logging.getLogger(__name__)
 
@@ -131,34 +131,39 @@ class ArmSource(Protocol):
     def start(self) -> None: ...
     def latest(self, body_q_wb: Quat | None, now_s: float) -> ArmAngles | None: ...
     def health(self) -> ArmHealth: ...
-    def drain_events(self) -> list[str]: ...
+    def drain_events(self) -> list[MissionEvent]: ...
     def close(self) -> None: ...
 
 
 class ArmEventLog:
     """One-line, log-worthy events for ``drain_events`` (the daemon logs them), kept the
-    same way by both arm sources. Needs ``_lock``, ``_events`` (a deque), ``_reported``."""
+    same way by both arm sources, each a :class:`~snamd.types.MissionEvent` whose kind says
+    whether it reports a fault (``ARMS_FAULT``: stale, failed, implausible, malformed) or
+    not (``ARMS``: started, back, recovered). Needs ``_lock``, ``_events`` (a deque) and
+    ``_reported``."""
 
     _lock: threading.Lock
-    _events: deque[str]
+    _events: deque[MissionEvent]
     _reported: set[str]
 
-    def _event(self, msg: str) -> None:
+    def _event(self, msg: str, kind: EventKind = EventKind.ARMS) -> None:
         log.info("%s", msg)
         with self._lock:
-            self._events.append(msg)
+            self._events.append(MissionEvent(kind, msg))
 
-    def _event_once(self, kind: str, msg: str) -> None:
-        if kind not in self._reported:
-            self._reported.add(kind)
-            self._event(msg)
+    def _fault(self, msg: str) -> None:
+        self._event(msg, EventKind.ARMS_FAULT)
 
-    def drain_events(self) -> list[str]:
+    def _fault_once(self, key: str, msg: str) -> None:
+        if key not in self._reported:
+            self._reported.add(key)
+            self._fault(msg)
+
+    def drain_events(self) -> list[MissionEvent]:
         with self._lock:
             out = list(self._events)
             self._events.clear()
         return out
-
 
 
 def oserror_text(e: OSError) -> str:

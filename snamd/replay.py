@@ -56,7 +56,7 @@ from .recorder import (
     dumps,
     read_recording,
 )
-from .types import EndReason, State, StepOutput
+from .types import EndReason, MissionEvent, State, StepOutput, recovery_count
 
 __all__ = ["ReplayResult", "add_replay_arguments", "cmd_replay", "replay", "replay_config"]
 
@@ -200,7 +200,7 @@ def replay(recording: str | Path | Recording, out_dir: str | Path, *,
     writer = PlyMapWriter(out / "map.ply", binary=False)
     log = TrajectoryLog(out / "trajectory.csv")
     chunks: list[np.ndarray] = []
-    events: list[tuple[float, str]] = []
+    events: list[tuple[float, MissionEvent]] = []
     n_steps = n_stops = n_flushes = n_events = 0
     mismatches = 0
     first_mismatch: dict[str, Any] | None = None
@@ -272,7 +272,7 @@ def replay(recording: str | Path | Recording, out_dir: str | Path, *,
     extra = {
         "replay_of": str(rec.path),
         "first_traversal_s": first_traversal,
-        "recoveries": sum(1 for _, e in events if e.startswith("recover attempt")),
+        "recoveries": recovery_count(events),
         "events": [f"{t:.2f} {e}" for t, e in events][:500],
         "arm_neutral_deg": list(cfg.vehicle.arm_neutral_deg),
         "map_bbox": _bbox(pts),

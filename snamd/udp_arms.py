@@ -23,7 +23,7 @@ from .imu_arms import (
     Quat,
     oserror_text,
 )
-from .types import ArmAngles
+from .types import ArmAngles, MissionEvent
 
 
 class UdpArmSource(ArmEventLog):
@@ -48,7 +48,7 @@ class UdpArmSource(ArmEventLog):
         self._stop = threading.Event()
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
-        self._events: deque[str] = deque(maxlen=1000)
+        self._events: deque[MissionEvent] = deque(maxlen=1000)
         self._last: tuple[float, int, tuple[float | None, ...]] | None = None  # t_rx, seq, a
         self._reported: set[str] = set()
         self._stale_flag = False
@@ -98,7 +98,7 @@ class UdpArmSource(ArmEventLog):
             except OSError as e:
                 if self._stop.is_set():
                     return
-                self._event_once("recv", f"arm feed: receive error {oserror_text(e)}; retrying")
+                self._fault_once("recv", f"arm feed: receive error {oserror_text(e)}; retrying")
                 self._stop.wait(0.05)
                 continue
             self.feed(data, peer)
@@ -112,7 +112,7 @@ class UdpArmSource(ArmEventLog):
             with self._lock:
                 self.counters[e.kind] += 1
                 self._last_error = f"malformed packet: {e}"
-            self._event_once(e.kind, f"arm feed: dropped a malformed packet ({e}); further "
+            self._fault_once(e.kind, f"arm feed: dropped a malformed packet ({e}); further "
                              "ones are only counted (health().counters)")
             return
         seq_no = pkt.seq
@@ -143,7 +143,7 @@ class UdpArmSource(ArmEventLog):
         if now_s - t_rx > self.cfg.stale_after_s:
             if not self._stale_flag:
                 self._stale_flag = True
-                self._event(f"arm feed: no packet for {now_s - t_rx:.2f} s; the wrench "
+                self._fault(f"arm feed: no packet for {now_s - t_rx:.2f} s; the wrench "
                             "estimator degrades to odometry-only")
             return None
         if self._stale_flag:
@@ -169,14 +169,14 @@ class UdpArmSource(ArmEventLog):
         if dead == self._dead_arms:
             return
         if len(dead) == self.n_arms and not self._dead_arms:    # all at once: one line
-            self._event("all arm IMUs stale (no valid angle in the feed): the wrench "
+            self._fault("all arm IMUs stale (no valid angle in the feed): the wrench "
                         "estimator runs on odometry only")
         else:
             for i in sorted(dead - self._dead_arms):
-                self._event(f"arm {i} (udp): stale (no valid angle in the feed); the wrench "
+                self._fault(f"arm {i} (udp): stale (no valid angle in the feed); the wrench "
                             "estimator degrades to odometry-only for it")
             if len(dead) == self.n_arms and len(self._dead_arms) < self.n_arms:
-                self._event("all arm IMUs stale: the wrench estimator runs on odometry only")
+                self._fault("all arm IMUs stale: the wrench estimator runs on odometry only")
         for i in sorted(self._dead_arms - dead):
             self._event(f"arm {i} (udp): recovered")
         self._dead_arms = dead

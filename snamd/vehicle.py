@@ -21,8 +21,6 @@ import numpy as np
 
 from .config import VehicleConfig
 
-ARM_NAMES = ("front_left", "rear_left", "rear_right", "front_right")
-
 
 def unit(angle_rad: float) -> np.ndarray:
     return np.array([math.cos(angle_rad), math.sin(angle_rad)])

@@ -24,6 +24,7 @@ from snamd.imu_arms import (
     arms_config_from_dict,
     make_arm_source,
 )
+from snamd.types import EventKind
 from snamd.udp_arms import UdpArmSource
 
 D = math.radians
@@ -394,7 +395,7 @@ def test_vanished_sensor_goes_stale_then_recovers_with_reinit():
     assert out.angle_rad[2] is None and all(out.angle_rad[i] is not None for i in (0, 1, 3))
     ev = src.drain_events()
     stale = [e for e in ev if "stale after" in e]
-    assert len(stale) == 1
+    assert len(stale) == 1 and stale[0].kind is EventKind.ARMS_FAULT
     assert stale[0].startswith("arm 2 (ch 2, 0x28): stale after 3 failed reads: I/O error: "
                                "NACK (errno 121, EREMOTEIO); the wrench estimator degrades to "
                                "odometry-only for it")
@@ -410,7 +411,8 @@ def test_vanished_sensor_goes_stale_then_recovers_with_reinit():
     assert out.angle_rad[2] == pytest.approx(0.0, abs=1e-3)
     ev = src.drain_events()
     assert any(e.startswith("arm 2 (ch 2, 0x28): initialised") for e in ev)
-    assert sum("recovered after" in e for e in ev) == 1
+    assert [e.kind for e in ev if "recovered after" in e] == [EventKind.ARMS]
+    assert all(e.kind is EventKind.ARMS for e in ev if "initialised" in e)
     assert sensors[2].resets == 2 and sensors[2].violations == []
 
 
@@ -645,3 +647,20 @@ def test_udp_feed_dead_arm_is_one_warning_and_recovery_is_one_line():
     clock[0] += 0.01
     feed(40, (0.0, 0.0, 0.0, 0.0))
     assert [e for e in src.drain_events() if "arm 1" in e] == ["arm 1 (udp): recovered"]
+
+
+def test_arm_events_carry_their_kind_fault_or_not():
+    """The daemon reads a line's severity from its kind, never from its words: a fault is
+    ARMS_FAULT, a start or a recovery is ARMS (even "recovered after 1.0 s stale")."""
+    clock = FakeClock()
+    src = UdpArmSource(ArmsConfig(source="udp"), monotonic=clock)
+    src.feed(pkt(1, [0.0] * 4), ("127.0.0.1", 9))
+    src.feed(b"garbage")
+    clock.advance(0.25)
+    src.latest(None, clock())
+    src.feed(pkt(2, [0.0] * 4), ("127.0.0.1", 9))
+    src.latest(None, clock())
+    got = [(e.kind, str(e).split(":")[0] + ":" + str(e).split(":")[1][:12])
+           for e in src.drain_events()]
+    assert [k for k, _ in got] == [EventKind.ARMS, EventKind.ARMS_FAULT, EventKind.ARMS_FAULT,
+                                   EventKind.ARMS], got
