@@ -11,8 +11,13 @@ Time limit: ``--max-time S``, or by default a budget per world of ``BUDGET_BASE_
 4.4 m close in 65 s against a budget of 134 s), so a large room is not cut short and a
 stuck flight does not fly 600 s.
 
-A flight *succeeds* when the loop closes with outline coverage >= 95 %, precision (map
-points within 5 cm of a true surface) >= 98 % and mean error <= 5 mm. It *ends away* from
+A flight *succeeds* when the loop closes with coverage of the reachable outline >= 95 %,
+precision (map points within 5 cm of a true surface) >= 98 % and mean error <= 5 mm. The
+reachable outline is what a propeller guard can touch at all (sim_bridge.reachability: a
+guard disc fits there, on the side the vehicle flies): the deepest r / tan(theta / 2) of a
+concave corner of angle theta is out of any guard's reach, so counting it would measure the
+corner, not the navigation. Convex outlines are reachable everywhere; the table shows the
+plain coverage, the reachable share and the coverage of it side by side. It *ends away* from
 the obstacle when its final position is farther than ``AWAY_M`` from every true surface
 (the vehicle's centre sits ~0.2 m off a wall it touches).
 
@@ -81,7 +86,7 @@ def time_budget_s(outline_m: float, traverse_speed_m_s: float) -> float:
 
 def succeeded(row: dict[str, Any]) -> bool:
     """The suite's criterion (module docstring); None figures fail."""
-    cov, prec, err = row.get("coverage"), row.get("precision"), row.get("mean_error_m")
+    cov, prec, err = row.get("reach_coverage"), row.get("precision"), row.get("mean_error_m")
     return bool(row.get("loop_closed")) and cov is not None and prec is not None \
         and err is not None and cov >= SUCCESS_COVERAGE and prec >= SUCCESS_PRECISION \
         and err <= SUCCESS_MEAN_ERROR_M
@@ -92,6 +97,7 @@ def fly(job: FlightJob) -> dict[str, Any]:
     import numpy as np
 
     from sim_bridge.mission import run_sim
+    from sim_bridge.reachability import reachable_coverage
     from sim_bridge.worldgen import generate_world, outline_length_m, write_world
     from snamd.config import load_config
 
@@ -109,10 +115,13 @@ def fly(job: FlightJob) -> dict[str, Any]:
     m, mm = res.metrics, res.metrics["map"]
     final = np.asarray(res.log.xy[-1] if res.log.xy else world.start_xy_m, float)
     final_d = float(world.surface_distance_m(final[None, :])[0])
+    reach_cov, reachable = reachable_coverage(world, res.map_points, cfg.vehicle.guard_radius_m,
+                                              tol_m=mm["tol_m"])
     row = {
         **asdict(job), "world": gw.data["name"], "kind": gw.params.get("kind", job.family),
         "max_time_s": budget, "end_reason": m["end_reason"], "loop_closed": m["loop_closed"],
         "flight_time_s": m["flight_time_s"], "coverage": mm["coverage"],
+        "reach_coverage": reach_cov, "reachable": reachable,
         "precision": mm["precision"], "mean_error_m": mm["mean_error_m"],
         "points": mm["points"], "recoveries": m.get("recoveries", 0),
         "final_distance_m": final_d, "ended_away": final_d > AWAY_M,
@@ -138,6 +147,7 @@ def _vals(rows: list[dict[str, Any]], key: str) -> list[float]:
 
 
 SUMMARY_COLUMNS = ("family", "flights", "success", "loop closed", "coverage (mean)",
+                   "reachable outline (mean)", "coverage of it (mean)",
                    "precision (mean)", "mean error [mm] (mean)",
                    "time to close the loop [s] mean (min-max)", "end reasons",
                    "ended away (> 0.5 m)")
@@ -153,6 +163,7 @@ def summary_cells(label: str, rows: list[dict[str, Any]]) -> list[str]:
     return [
         label, str(n), f"{ok}/{n} ({100 * ok / n:.0f} %)" if n else "-",
         f"{len(closed)}/{n}", _pct(_mean(_vals(rows, "coverage"))),
+        _pct(_mean(_vals(rows, "reachable"))), _pct(_mean(_vals(rows, "reach_coverage"))),
         _pct(_mean(_vals(rows, "precision"))), "-" if err is None else f"{1000 * err:.1f}",
         f"{_mean(closed):.1f} ({min(closed):.1f}-{max(closed):.1f})" if closed else "-",
         ", ".join(f"{k} {v}" for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])),
@@ -161,7 +172,8 @@ def summary_cells(label: str, rows: list[dict[str, Any]]) -> list[str]:
 
 
 FLIGHT_COLUMNS = ("world", "kind", "sim seed", "end reason", "flight time [s]", "limit [s]",
-                  "coverage", "precision", "mean error [mm]", "final distance [m]", "success")
+                  "coverage", "reachable", "coverage of it", "precision", "mean error [mm]",
+                  "final distance [m]", "success")
 
 
 def flight_cells(r: dict[str, Any]) -> list[str]:
@@ -169,6 +181,7 @@ def flight_cells(r: dict[str, Any]) -> list[str]:
     d = f"{r['final_distance_m']:.2f}"
     return [r["world"], str(r["kind"]), str(r["sim_seed"]), str(r["end_reason"]),
             f"{r['flight_time_s']:.1f}", f"{r['max_time_s']:.0f}", _pct(r["coverage"]),
+            _pct(r.get("reachable")), _pct(r.get("reach_coverage")),
             _pct(r["precision"]), "-" if err is None else f"{1000 * err:.1f}",
             f"**{d} away**" if r["ended_away"] else d, "yes" if r["success"] else "no"]
 
