@@ -8,12 +8,25 @@ takes 1-2 minutes of wall time. One PX4 at a time, each on an instance number of
 
 from __future__ import annotations
 
+import asyncio
 import json
+import math
 import os
+import time
 
+import numpy as np
 import pytest
 
 from sim_bridge.px4.flight import fly, free_air_force
+from sim_bridge.px4.hil import (
+    G_M_S2,
+    HilRun,
+    QuadModel,
+    QuadState,
+    SensorNoise,
+    hil_sensor_msg,
+    step,
+)
 from sim_bridge.px4.launcher import (
     READY_FOR_TAKEOFF,
     STARTUP_DONE,
@@ -23,6 +36,7 @@ from sim_bridge.px4.launcher import (
     params_script,
     why_no_build,
 )
+from snamd.mavlink_io import MavlinkLink, Mode
 
 pytestmark = pytest.mark.px4
 
@@ -101,3 +115,97 @@ def test_snamd_arms_after_readiness_and_flies_free_air_without_contact(px4_build
     metrics = json.loads((r.out / "metrics.json").read_text())
     assert metrics["end_reason"] == "max_time" and metrics["map_points"] == 0, metrics
     assert "offboard -> hold" in text                  # the end: Hold, PX4 agrees
+
+
+# ------------------------------------------------------------ HIL: our physics as PX4's world
+
+def _hover_state(z_ned_m: float = -1.0) -> QuadState:
+    m = QuadModel()
+    return QuadState(pos_ned_m=np.array([0.0, 0.0, z_ned_m]), motor_u=np.full(4, m.hover_u))
+
+
+def test_hil_model_hovers_at_the_hover_command_and_falls_without_it():
+    m = QuadModel()
+    s = _hover_state()
+    for _ in range(250):
+        s = step(m, s, np.full(4, m.hover_u), 0.004)
+    assert s.pos_ned_m[2] == pytest.approx(-1.0, abs=1e-9)
+    assert np.allclose(s.rates_frd_rad_s, 0.0)
+    s = _hover_state()
+    for _ in range(100):                                   # 0.4 s with the motors off
+        s = step(m, s, np.zeros(4), 0.004)
+    assert 0.3 < s.pos_ned_m[2] + 1.0 < 0.8                # fell, g t^2 / 2 less the lag
+
+
+def test_hil_model_moments_follow_px4s_rotor_layout():
+    """CA_ROTOR*: KM > 0 rotors (0, 1) turn the nose right (+z FRD); the front rotors
+    (0, 2) pitch the nose up (+y FRD); the right rotors (0, 3) roll left (-x FRD)."""
+    m = QuadModel()
+    h = m.hover_u
+    for u, axis, sign in (((h + .1, h + .1, h - .1, h - .1), 2, +1),
+                          ((h + .1, h - .1, h + .1, h - .1), 1, +1),
+                          ((h + .1, h - .1, h - .1, h + .1), 0, -1)):
+        s = replace_motors(_hover_state(), u)
+        s = step(m, s, np.array(u), 0.004)
+        assert sign * s.rates_frd_rad_s[axis] > 0, (u, s.rates_frd_rad_s)
+
+
+def replace_motors(s: QuadState, u) -> QuadState:
+    return QuadState(s.pos_ned_m, s.vel_ned_m_s, s.q_frd_to_ned, s.rates_frd_rad_s,
+                     np.asarray(u, float))
+
+
+def test_hil_sensor_at_rest_reads_gravity_up_and_the_baro_altitude():
+    rng = np.random.default_rng(0)
+    quiet = SensorNoise(0.0, 0.0, 0.0, 0.0, 0.0)
+    msg = hil_sensor_msg(QuadState(), 4000, rng, quiet)
+    assert (msg.xacc, msg.yacc, msg.zacc) == pytest.approx((0.0, 0.0, -G_M_S2))
+    assert msg.abs_pressure == pytest.approx(956.0, abs=0.5)       # ISA hPa at 488 m
+    assert msg.fields_updated == 0x1BFF and msg.id == 0
+
+
+def test_hil_px4_gets_ready_on_our_feed_and_hovers_on_our_physics(px4_build):
+    """PX4's EKF2 on our HIL_SENSOR + HIL_GPS: Ready for takeoff, then PX4's own take-off
+    and Hold fly our rigid body: it hovers at the take-off height on the hover command."""
+    with HilRun(px4_build, real_time=True) as run:
+        run.px4.wait_for(READY_FOR_TAKEOFF, 60.0)
+        sim = run.sim
+
+        async def take_off_and_hover() -> list[tuple[float, float, float]]:
+            link = MavlinkLink(run.px4.companion_url)
+            try:
+                await link.connect(20.0)
+                await link.start_telemetry()
+                await link.arm(ready_timeout_s=30.0)
+                await link.takeoff(1.0)
+                t_end = time.monotonic() + 40.0
+                while time.monotonic() < t_end and not (
+                        link.tel.mode is Mode.HOLD and sim.state.pos_ned_m[2] < -0.95):
+                    await asyncio.sleep(0.1)
+                samples = []
+                for _ in range(30):                      # 3 s of hover
+                    await asyncio.sleep(0.1)
+                    samples.append((float(sim.state.pos_ned_m[2]), float(sim.u.mean()),
+                                    float(link.tel.pos_ned_m[2] - sim.state.pos_ned_m[2])))
+                return samples
+            finally:
+                await link.close()
+        samples = asyncio.run(take_off_and_hover())
+        assert run.error is None
+    z, u, est_err = (np.array(c) for c in zip(*samples, strict=True))
+    assert np.all(np.abs(z + 1.0) < 0.1), z               # at the take-off height
+    assert abs(u.mean() - QuadModel().hover_u) < 0.03     # on the hover command
+    assert np.all(np.abs(est_err - est_err.mean()) < 0.05)  # PX4's estimate follows ours
+    assert math.isfinite(run.sim.stats.sim_s) and run.sim.stats.controls > 1000
+
+
+def test_snamd_flies_free_air_on_hil_without_contact(px4_build, tmp_path):
+    """The daemon talks only to PX4; PX4's controllers fly our physics (no walls yet)."""
+    r = fly(px4_build, tmp_path / "m", backend="hil", max_time_s=20.0)
+    text = "\n".join(r.daemon_lines)
+    assert r.rc == 0 and r.px4_rc == 0, text[-2000:]
+    assert "first contact" not in text and "armed; ground z" in text
+    force = free_air_force(r.out / "trajectory.csv")
+    (r.out / "free_air_force.json").write_text(json.dumps(force))
+    assert force["contact_rows"] == 0 and force["n"] > 500
+    assert force["max_n"] < 1.5

@@ -1,9 +1,10 @@
-"""One snamd mission against real PX4 SITL: PX4 (SIH) started, the daemon flown, both ended.
+"""One snamd mission against real PX4 SITL: PX4 started, the daemon flown, both ended.
 
-``fly(build, out)`` starts PX4 with :class:`sim_bridge.px4.launcher.Px4Sitl`, runs
+``fly(build, out)`` starts PX4 with :class:`sim_bridge.px4.launcher.Px4Sitl` (its SIH
+physics; ``backend="hil"``: our physics behind ``simulator_mavlink``), runs
 ``snamd run`` in sim mode on PX4's companion port (the daemon arms once PX4 is ready, takes
 off, enters OFFBOARD and flies the mission), waits for the daemon to end, then stops PX4.
-SIH has no walls and no arm feed: the mission is the empty world's (``arms.source: none``,
+Neither has walls or an arm feed yet: the mission is the empty world's (``arms.source: none``,
 the force estimate from PX4's own odometry), flown until ``max_time_s``.
 
 :func:`free_air_force` reads the daemon's trajectory.csv: the magnitude of the filtered
@@ -27,6 +28,7 @@ import yaml
 
 from snamd.types import State
 
+from .hil import HilRun
 from .launcher import READY_FOR_TAKEOFF, STARTUP_DONE, Px4Sitl
 
 # a simulation shares the machine with everything else: the demo's tolerances, not the
@@ -65,13 +67,22 @@ class FlightResult:
     px4_rc: int | None = None
 
 
-def fly(build: Path, out: Path, *, max_time_s: float = 30.0, timeout_s: float = 300.0,
-        user_config: dict[str, Any] | None = None, quiet: bool = True) -> FlightResult:
-    """PX4 SIH + ``snamd run``; PX4 is stopped whatever happens."""
+def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.0,
+        timeout_s: float = 300.0, user_config: dict[str, Any] | None = None,
+        quiet: bool = True) -> FlightResult:
+    """PX4 + ``snamd run``; PX4 (and our HIL physics) stopped whatever happens.
+
+    ``backend``: "sih" (PX4's own physics) or "hil" (sim_bridge.px4.hil's, in real time)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    px4 = Px4Sitl(build)
-    px4.start()
+    if backend == "hil":
+        hil = HilRun(build, real_time=True).start()
+        px4, stop_px4 = hil.px4, hil.stop
+    elif backend == "sih":
+        px4 = Px4Sitl(build).start()
+        stop_px4 = px4.stop
+    else:
+        raise ValueError(f"backend {backend!r}: 'sih' or 'hil'")
     dm = None
     lines: list[str] = []
     ready = None
@@ -104,7 +115,7 @@ def fly(build: Path, out: Path, *, max_time_s: float = 30.0, timeout_s: float = 
         if dm is not None and dm.poll() is None:
             dm.kill()
             dm.wait(5.0)
-        px4_rc = px4.stop()
+        px4_rc = stop_px4()
         (out / "px4.log").write_text("\n".join(px4.log_lines) + "\n")
         (out / "daemon.log.txt").write_text("\n".join(lines) + "\n")
     return FlightResult(rc, out, ready, lines, list(px4.log_lines), px4_rc)
