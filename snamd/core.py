@@ -80,7 +80,8 @@ class Core:
         self.wrench_filter = make_wrench_filter(cfg.filters)
         self.yaw_rate_filter = make_yaw_rate_filter(cfg.filters)
         self.fsm = SnamFsm(cfg)
-        self.mapper = make_mapper(self.geom, cfg.mapping)
+        self.mapper = make_mapper(self.geom, cfg.mapping,
+                                  along_face=cfg.control.normal_mode == "continuous")
         self.t_last: float | None = None
         self.z_hold: float | None = None
         self.mapping_on = False

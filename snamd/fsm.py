@@ -198,6 +198,7 @@ class SnamFsm:
         self.lam_b = AXES["+Y"]
         self._cn_w: np.ndarray | None = None      # continuous: C_n held in the world
         self._renamed = False                      # continuous: C_n's axis name turned
+        self._cn_rate_rad_s = 0.0                  # continuous: how fast C_n turns (world)
         self._touch_s = 0.0                        # continuous: a guard held touching
         self._ahead_s = 0.0                        # continuous: pushed back from ahead
         self._face_lam_w: np.ndarray | None = None
@@ -305,8 +306,12 @@ class SnamFsm:
         friction taken out: the obstacle pushes the vehicle with ``-N C_n - mu N lambda``
         while it slides along lambda, so ``C_n ~ -f - mu N lambda``. The held C_n turns
         towards it with time constant ``NORMAL_TAU_S`` (the filter's noise, not the wall,
-        is what a faster one follows), at most ``NORMAL_RATE_RAD_S``, and only in steady
-        contact: a guard rolling off an edge says nothing about the face. The name (the
+        is what a faster one follows), at most ``NORMAL_RATE_RAD_S``, while pressed (past
+        f_release), and past the face's end under the leading guard only on a curve (the
+        held normal has been turning clockwise faster than ``CURVE_RATE_RAD_S``): there the
+        trailing guard's force through its centre is the local normal, which is how a curve
+        is followed; at a corner its moment twists the vehicle and the force turns with the
+        twist. The name (the
         nearest body axis: which guards lead and trail) changes only past 50 deg, and
         every ``FACE_TURN_DEG`` of turn starts a new face for the mapper, so a curve is
         mapped as short faces, none of them a line to be cut at a false corner.
@@ -314,8 +319,13 @@ class SnamFsm:
         if self._cn_w is None:
             self._cn_w = rot @ self.cn_b
             self._face_lam_w = rot @ self.lam_b
+            self._cn_rate_rad_s = 0.0
         f_n = -float(f @ self.cn_b)
-        if settled and not self._past_end and f_n >= self.th.f_release_n:
+        # past the end under the leading guard only on a curve: there the trailing guard's
+        # force through its centre is the local normal; at a corner the trailing guard's
+        # moment twists the vehicle and the force turns with the twist, not with the wall
+        curve = self._cn_rate_rad_s < -self.CURVE_RATE_RAD_S
+        if settled and f_n >= self.th.f_release_n and (curve or not self._past_end):
             meas = -f
             if self._speed_m_s > self.SLIDING_M_S:
                 meas = meas - self.cfg.wrench.contact_friction * f_n * self.lam_b
@@ -326,6 +336,9 @@ class SnamFsm:
             step = min(max(ang * dt / self.NORMAL_TAU_S, -lim), lim)
             c, s = math.cos(step), math.sin(step)
             self._cn_w = np.array([c * cw[0] - s * cw[1], s * cw[0] + c * cw[1]])
+            if not self._past_end:
+                a = dt / self.CURVE_TAU_S
+                self._cn_rate_rad_s += a * (step / dt - self._cn_rate_rad_s)
         u = rot.T @ self._cn_w
         self.cn_b, self.lam_b = u, np.array([-u[1], u[0]])
         if float(u @ AXES[self.cn]) < math.cos(math.radians(50.0)):
@@ -354,6 +367,8 @@ class SnamFsm:
     TOUCH_S = 0.1
     AHEAD_S = 0.1
     CONFORMED_DEG = 5.0
+    CURVE_RATE_RAD_S = 0.05    # a held normal turning clockwise faster than this: a curve
+    CURVE_TAU_S = 1.0
     NORMAL_TAU_S = 0.4
     NORMAL_RATE_RAD_S = 0.6
     SLIDING_M_S = 0.03
@@ -744,7 +759,9 @@ class SnamFsm:
                            and angle_diff(inp.yaw_rad, wrap_2pi(self._yaw_hold))
                            < -self.TWIST_RAD)
                 self._twist_s = self._twist_s + inp.dt_s if twisted else 0.0
-                self._past_end = self._past_end or (
+                # (continuous: not for good - on a curve the leading guard lifts while the
+                # held normal catches up, and touches again: the face goes on)
+                self._past_end = (self._past_end and not (self.continuous and gc[lead])) or (
                     self._lead_touched and self._lead_lost_s >= th.contact_lost_s) or (
                     self._twist_s >= self.TWIST_S)
                 trail_touch = bool(gc[trail])

@@ -150,10 +150,17 @@ class ContactMapper:
     LINE_M = 0.10
     EDGE_MARGIN_M = 0.0
 
-    def __init__(self, geom: VehicleGeometry, cfg: MappingConfig, min_force_n: float = 0.3):
+    def __init__(self, geom: VehicleGeometry, cfg: MappingConfig, min_force_n: float = 0.3,
+                 along_face: bool = False):
         self.geom = geom
         self.cfg = cfg
         self.min_force_n = min_force_n
+        # ``along_face``: how far a guard has gone is measured along the face's own
+        # direction, not the current lambda. The two agree while lambda is a body axis
+        # (axis mode); with a continuous normal lambda turns within a face (a curve), and
+        # a point's projection on the turning lambda can run backwards as the vehicle
+        # goes forwards, so no point would ever be confirmed.
+        self.along_face = along_face
         self.cells: set[tuple[int, int]] = set()
         self._face: int | None = None
         self._pending: dict[int, list[tuple[float, np.ndarray]]] = {}
@@ -225,7 +232,7 @@ class ContactMapper:
             if g not in touching:         # left the face before confirming: edge roll-off
                 del self._pending[g]
         for g, p in zip(idx, w, strict=True):
-            along = float(p[:2] @ lam_w)
+            along = float(p[:2] @ (self._lam_w if self.along_face else lam_w))
             lst = self._pending.setdefault(int(g), [])
             lst.append((along, p))
             while lst and lst[0][0] <= along - self.CONFIRM_M:
@@ -521,9 +528,11 @@ class BlockMapper:
         return out
 
 
-def make_mapper(geom: VehicleGeometry, cfg: MappingConfig, control_rate_hz: float = 50.0
-                ) -> ContactMapper | BlockMapper:
-    """The profile's mapper; ``control_rate_hz`` is how often the core calls it."""
+def make_mapper(geom: VehicleGeometry, cfg: MappingConfig, control_rate_hz: float = 50.0,
+                along_face: bool = False) -> ContactMapper | BlockMapper:
+    """The profile's mapper; ``control_rate_hz`` is how often the core calls it;
+    ``along_face``: the contact mapper's progress along the face's own direction (for a
+    state machine whose lambda turns within a face: continuous normal mode)."""
     if cfg.mapper == "block":
         return BlockMapper(geom, cfg, control_rate_hz=control_rate_hz)
-    return ContactMapper(geom, cfg)
+    return ContactMapper(geom, cfg, along_face=along_face)
