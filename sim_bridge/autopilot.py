@@ -29,14 +29,10 @@ import math
 
 import numpy as np
 
-from .physics import TrueState, wrap_2pi
+from snamd.frames import TWO_PI, wrap_2pi, wrap_pi_modulo
+
+from .physics import TrueState
 from .sim_config import AutopilotConfig
-
-TWO_PI = 2.0 * math.pi
-
-
-def _wrap_pi(a: float) -> float:
-    return (a + math.pi) % TWO_PI - math.pi
 
 
 def _rotmat_to_quat(r: list[list[float]]) -> tuple[float, float, float, float]:
@@ -196,7 +192,7 @@ class EmulatedAutopilot:
         self._force = np.array([self.mass_kg * satx, self.mass_kg * saty])
 
         # ---- yaw P -> rate setpoint -> rate PI(D) -> torque
-        rsp = cfg.yaw_p * _wrap_pi(spyaw - yaw) + self._yaw_rate_ff
+        rsp = cfg.yaw_p * wrap_pi_modulo(spyaw - yaw) + self._yaw_rate_ff
         rsp = max(-cfg.yaw_rate_max_rad_s, min(cfg.yaw_rate_max_rad_s, rsp))
         self.yaw_rate_sp_rad_s = rsp
         rdot = 0.0 if self._r_prev is None else (rate - self._r_prev) / dt

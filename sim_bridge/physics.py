@@ -52,18 +52,11 @@ import mujoco
 import numpy as np
 
 from snamd.config import VehicleConfig
+from snamd.frames import wrap_2pi
 from snamd.vehicle import VehicleGeometry
 
 from .sim_config import PhysicsConfig
 from .worlds import Circle, Polygon, Wall, World
-
-TWO_PI = 2.0 * math.pi
-
-
-def wrap_2pi(a: float) -> float:
-    """Angle in [0, 2 pi) (``%`` alone can return 2 pi for tiny negative inputs)."""
-    w = a % TWO_PI
-    return 0.0 if w >= TWO_PI else w
 
 
 @dataclass(frozen=True)

@@ -122,6 +122,14 @@ def wrap_pi(a: Any) -> Any:
     return np.where(np.isfinite(x), r + 0.0, np.nan)
 
 
+def wrap_pi_modulo(a: float) -> float:
+    """``(a + pi) % 2pi - pi``: [-pi, pi) like :func:`wrap_pi`, but not exact: adding pi
+    rounds ``a`` to the spacing of floats near pi (~4e-16). The simulated PX4 yaw controller
+    (sim_bridge/autopilot.py) and its heading reports fly with this form, and every recorded
+    map depends on its rounding, so it is kept as it was; new code uses :func:`wrap_pi`."""
+    return (a + math.pi) % TWO_PI - math.pi
+
+
 def wrap_pi_closed(a: float) -> float:
     """Wrap a finite scalar to (-pi, pi] (so -pi maps to +pi): the arm angles' range."""
     r = math.fmod(a, TWO_PI)

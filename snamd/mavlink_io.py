@@ -69,7 +69,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .frames import quat_ned_frd_to_enu_flu, wrap_2pi, yaw_enu_to_ned
+from .frames import enu_to_ned, frd_to_flu, ned_to_enu, quat_ned_frd_to_enu_flu, yaw_enu_to_ned
 from .types import Odometry, Setpoint
 
 log = logging.getLogger("snamd.mavlink")
@@ -135,11 +135,13 @@ def odometry_from_px4(t_s: float, pos_ned_m, vel_ned_m_s, q_ned_frd, rates_frd_r
     """PX4 local position/velocity (NED), attitude (NED->FRD) and body rates (FRD) ->
     the core's Odometry (ENU/FLU, z = height above the on-ground z at arming)."""
     n, e, d = (float(v) for v in pos_ned_m)
-    vn, ve, vd = (float(v) for v in vel_ned_m_s)
+    pos = ned_to_enu((n, e, d - ground_z_ned_m))       # z: height above the ground
+    vel = ned_to_enu(np.asarray(vel_ned_m_s, float))
     q = quat_ned_frd_to_enu_flu(np.asarray(q_ned_frd, float))
-    return Odometry(t_s, (e, n, -(d - ground_z_ned_m)), (ve, vn, -vd),
+    return Odometry(t_s, (float(pos[0]), float(pos[1]), float(pos[2])),
+                    (float(vel[0]), float(vel[1]), float(vel[2])),
                     (float(q[0]), float(q[1]), float(q[2]), float(q[3])),
-                    -float(rates_frd_rad_s[2]))
+                    float(frd_to_flu(np.asarray(rates_frd_rad_s, float))[2]))
 
 
 @dataclass(frozen=True)
@@ -158,17 +160,18 @@ def setpoint_to_px4(sp: Setpoint, ground_z_ned_m: float,
 
     ``mc_yaw_p`` > 0 (PX4's MC_YAW_P, 1/s) turns the yaw-rate feed-forward into a lead on
     the yaw setpoint (see the module docstring); 0 drops it."""
-    x, y, z = sp.pos_enu_m
-    vx, vy, vz = sp.vel_ff_enu_m_s
-    ax, ay, az = sp.acc_ff_enu_m_s2
     lead = sp.yaw_rate_ff_rad_s / mc_yaw_p if mc_yaw_p > 0 else 0.0
     lead = min(max(lead, -MAX_YAW_LEAD_RAD), MAX_YAW_LEAD_RAD)   # never past the turn
     yaw_enu = sp.yaw_rad + lead
-    yaw_ned = math.degrees(wrap_2pi(yaw_enu_to_ned(yaw_enu)))
+    yaw_ned = math.degrees(yaw_enu_to_ned(yaw_enu))
     if yaw_ned > 180.0:
         yaw_ned -= 360.0
-    return Px4Setpoint((float(y), float(x), float(ground_z_ned_m - z)), yaw_ned,
-                       (float(vy), float(vx), float(-vz)), (float(ay), float(ax), float(-az)))
+    pos = enu_to_ned(np.asarray(sp.pos_enu_m, float))
+    vel = enu_to_ned(np.asarray(sp.vel_ff_enu_m_s, float))
+    acc = enu_to_ned(np.asarray(sp.acc_ff_enu_m_s2, float))
+    return Px4Setpoint((float(pos[0]), float(pos[1]), float(pos[2] + ground_z_ned_m)), yaw_ned,
+                       (float(vel[0]), float(vel[1]), float(vel[2])),
+                       (float(acc[0]), float(acc[1]), float(acc[2])))
 
 
 # SYS_STATUS bits (MAV_SYS_STATUS_SENSOR): PX4's local position estimate, its arming verdict,

@@ -399,3 +399,60 @@ def test_nlerp_ends_midpoint_and_shorter_arc():
     assert fr.quat_twist_z(fr.quat_nlerp_tuple(a, b, 0.5)) == pytest.approx(0.5, abs=1e-12)
     neg_b = tuple(-c for c in b)                 # the same rotation: still the short way
     assert fr.quat_twist_z(fr.quat_nlerp_tuple(a, neg_b, 0.5)) == pytest.approx(0.5, abs=1e-12)
+
+
+def test_wrap_2pi_is_the_physics_former_wrap_bit_for_bit():
+    def former(a: float) -> float:       # sim_bridge/physics.py's own copy before issue 10
+        w = a % TWO_PI
+        return 0.0 if w >= TWO_PI else w
+
+    rng = np.random.default_rng(5)
+    xs = list(rng.uniform(-40.0, 40.0, 5000)) + [-1e-17, -0.0, 0.0, TWO_PI, -TWO_PI, 1e15]
+    for x in xs:
+        assert fr.wrap_2pi(float(x)).hex() == former(float(x)).hex()
+
+
+def test_wrap_pi_modulo_keeps_the_sim_autopilots_rounding():
+    rng = np.random.default_rng(6)
+    for x in list(rng.uniform(-40.0, 40.0, 5000)) + [math.pi, -math.pi, 0.0]:
+        a = fr.wrap_pi_modulo(float(x))
+        assert a.hex() == ((float(x) + math.pi) % TWO_PI - math.pi).hex()
+        assert -math.pi <= a < math.pi
+        assert a == pytest.approx(fr.wrap_pi(float(x)), abs=1e-14)
+    assert fr.wrap_pi_modulo(1e-17) == 0.0 != fr.wrap_pi(1e-17)   # rounded, not exact
+
+
+def test_mavlink_io_converts_through_frames_bit_for_bit_as_its_former_hand_swaps():
+    """odometry_from_px4 / setpoint_to_px4 call ned_to_enu, enu_to_ned and frd_to_flu; they
+    give the very floats (zero signs included) of the swaps they replaced."""
+    from snamd.mavlink_io import odometry_from_px4, setpoint_to_px4
+    from snamd.types import Setpoint
+
+    rng = np.random.default_rng(7)
+    vals = [0.0, -0.0, 1.35, -1.35] + list(rng.normal(0.0, 3.0, 40))
+    for i in range(200):
+        n, e, d, vn, ve, vd, r, g = (float(vals[(i * 7 + k * 13) % len(vals)])
+                                     for k in range(8))
+        odo = odometry_from_px4(0.0, (n, e, d), (vn, ve, vd), (1.0, 0.0, 0.0, 0.0),
+                                (0.0, 0.0, r), g)
+        want = ((e, n, -(d - g)), (ve, vn, -vd), -r)
+        got = (odo.pos_enu_m, odo.vel_enu_m_s, odo.yaw_rate_rad_s)
+        assert repr(got) == repr(want)
+        sp = Setpoint((n, e, d), 0.3, (vn, ve, vd), (r, g, n), 0.0)
+        px = setpoint_to_px4(sp, g)
+        x, y, z = sp.pos_enu_m
+        vx, vy, vz = sp.vel_ff_enu_m_s
+        ax, ay, az = sp.acc_ff_enu_m_s2
+        want_sp = ((y, x, g - z), (vy, vx, -vz), (ay, ax, -az))
+        assert repr((px.pos_ned_m, px.vel_ned_m_s, px.acc_ned_m_s2)) == repr(want_sp)
+
+
+def test_abs_angle_diff_is_abs_remainder_bit_for_bit():
+    """mapping.py's ``abs(math.remainder(a - b, math.tau))`` (its face-settle spread and
+    corner deviation) is ``abs(angle_diff(a, b))``: both reduce exactly, and they differ
+    only in the sign they give +-pi, which abs removes."""
+    rng = np.random.default_rng(8)
+    pairs = [(float(a), float(b)) for a, b in rng.uniform(-4.0, 4.0, (20000, 2))]
+    pairs += [(math.pi, 0.0), (-math.pi, 0.0), (0.0, math.pi), (3.0, -3.0), (0.0, -0.0)]
+    for a, b in pairs:
+        assert abs(fr.angle_diff(a, b)).hex() == abs(math.remainder(a - b, math.tau)).hex()
