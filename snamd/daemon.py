@@ -51,7 +51,7 @@ from .mavlink_io import LinkError, MavlinkLink, StallGuard
 from .mission_log import import_plotting
 from .recorder import FlightRecorder
 from .sdnotify import LoopWatchdog, SdNotifier
-from .types import ArmAngles, EventKind, MissionEvent
+from .types import ArmAngles, MissionEvent
 
 log = logging.getLogger("snamd.daemon")
 
@@ -67,20 +67,6 @@ STOP_ACTION = {
     "flying the mission": "Hold, flush the map, write the mission files, exit 0",
     "ending the mission": "the mission files are being written, then exit 0",
 }
-
-# The arm sources' event lines (snamd/imu_arms.py, plain text so far) that report a fault:
-# the one place their kind is read from the text, until the sources emit MissionEvents.
-_ARM_FAULT_WORDS = ("stale", "fail", "error", "unexpected", "malformed", "implausible",
-                    "no packet", "no sample", "odometry")
-
-
-def arm_event(text: str) -> MissionEvent:
-    """An arm source's event line with its kind (ARMS_FAULT or ARMS)."""
-    if isinstance(text, MissionEvent):
-        return text
-    bad = any(w in text for w in _ARM_FAULT_WORDS)
-    return MissionEvent(EventKind.ARMS_FAULT if bad else EventKind.ARMS, text)
-
 
 class Daemon:
     """One daemon process. ``run()`` returns the exit code.
@@ -312,8 +298,7 @@ class Daemon:
         if src is None:
             return None
         a = src.latest(q_wb, mono_now)
-        for text in src.drain_events():
-            ev = arm_event(text)
+        for ev in src.drain_events():        # MissionEvents: ARMS, or ARMS_FAULT (warned)
             log.log(ev.severity, "arm sensors: %s", ev)
             self.event(ev)
         if a is None:

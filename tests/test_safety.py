@@ -345,3 +345,4 @@ def test_the_cores_end_takes_the_configured_action_and_wins_over_later_reasons(a
                             q_wb=_roll_q(40.0)), lim)
     assert (v.end_reason, v.message, v.action) == (EndReason.LOOP_CLOSED,
                                                    "mission ended: loop_closed", action)
+
