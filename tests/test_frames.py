@@ -456,3 +456,16 @@ def test_abs_angle_diff_is_abs_remainder_bit_for_bit():
     pairs += [(math.pi, 0.0), (-math.pi, 0.0), (0.0, math.pi), (3.0, -3.0), (0.0, -0.0)]
     for a, b in pairs:
         assert abs(fr.angle_diff(a, b)).hex() == abs(math.remainder(a - b, math.tau)).hex()
+
+
+def test_the_sim_autopilots_yaw_conversions_are_frames_bit_for_bit():
+    """The PX4-like autopilot's setpoint yaw (commander) and home yaw (telemetry) go
+    through frames and give the floats of the expressions they replaced."""
+    from sim_bridge.autopilot_px4like.telemetry import yaw_ned_from_enu
+
+    rng = np.random.default_rng(9)
+    for y in list(rng.uniform(-10.0, 10.0, 5000)) + [0.0, math.pi / 2, -math.pi, math.pi]:
+        y = float(y)
+        assert fr.yaw_ned_to_enu(y).hex() == fr.wrap_2pi(math.pi / 2.0 - y).hex()
+        assert yaw_ned_from_enu(y).hex() == \
+            ((math.pi / 2.0 - y + math.pi) % (2.0 * math.pi) - math.pi).hex()

@@ -43,7 +43,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from snamd.frames import wrap_2pi
+from snamd.frames import yaw_ned_to_enu
 
 from ..plant import Plant
 from .modes import (
@@ -134,7 +134,7 @@ def setpoint_from_message(m: Any, ground_z_ned_m: float,
     vel_xy = (float(m.vy), float(m.vx)) if use(_MASK_VX | _MASK_VY, m.vx, m.vy) else None
     vel_up = -float(m.vz) if use(_MASK_VZ, m.vz) else None
     acc_xy = (float(m.afy), float(m.afx)) if use(_MASK_AX | _MASK_AY, m.afx, m.afy) else None
-    yaw = wrap_2pi(math.pi / 2.0 - float(m.yaw)) if use(_MASK_YAW, m.yaw) else None
+    yaw = yaw_ned_to_enu(float(m.yaw)) if use(_MASK_YAW, m.yaw) else None
     rate = -float(m.yaw_rate) if use(_MASK_YAW_RATE, m.yaw_rate) else None
     if pos_xy is None and vel_xy is None:
         warn("nopos", "setpoint without x/y position or velocity: holding x/y")

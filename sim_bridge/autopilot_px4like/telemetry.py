@@ -29,6 +29,7 @@ from snamd.frames import (
     quat_enu_flu_to_ned_frd,
     quat_rotate,
     roll_pitch_from_quat,
+    wrap_pi_modulo,
 )
 from snamd.types import Odometry
 
@@ -63,7 +64,7 @@ def euler_zyx(q: Sequence[float]) -> tuple[float, float, float]:
 
 def yaw_ned_from_enu(yaw_enu_rad: float) -> float:
     """PX4 heading in [-pi, pi) from the core's yaw."""
-    return (math.pi / 2.0 - yaw_enu_rad + math.pi) % (2.0 * math.pi) - math.pi
+    return wrap_pi_modulo(math.pi / 2.0 - yaw_enu_rad)
 
 
 class Telemetry:
