@@ -113,6 +113,7 @@ import numpy as np
 from .config import SnamConfig
 from .control import ContactAdmittance, YawAdmittance, frontier_bound
 from .frames import angle_diff, rot_body_to_world, wrap_2pi
+from .fsm_table import Event, next_state
 from .types import EndReason, State
 from .vehicle import VehicleGeometry
 
@@ -250,32 +251,36 @@ class SnamFsm:
         self.last_xy: np.ndarray | None = None
 
     # ------------------------------------------------------------------ helpers
-    def _enter(self, state: State, t: float, events: list[str], why: str = "") -> None:
+    def _go(self, event: Event, t: float, events: list[str], why: str = "") -> None:
+        """Take the table's transition for ``event`` (snamd/fsm_table.py); the caller has
+        set up the next state's memory."""
+        state = next_state(self.state, event)
         if state != self.state:
             events.append(f"state {self.state.name} -> {state.name}" + (f" ({why})" if why else ""))
         self.state = state
         self.t_state = t
 
-    def _finish(self, reason: EndReason, t: float, events: list[str], pos: np.ndarray) -> None:
+    def _finish(self, reason: EndReason, t: float, events: list[str], pos: np.ndarray,
+                event: Event) -> None:
         self.end_reason = reason
         self.sp_xy = pos.copy()
-        self._enter(State.DONE, t, events, reason.value)
+        self._go(event, t, events, reason.value)
 
     def _start_exploration(self, t: float, pos: np.ndarray, direction: np.ndarray,
-                           events: list[str], why: str) -> None:
+                           events: list[str], why: str, event: Event) -> None:
         self.line_origin = pos.copy()
         self.line_dir = direction / np.linalg.norm(direction)
         self.carrot_s = 0.0
         self._explore_limit_m: float | None = None
-        self._enter(State.EXPLORATION, t, events, why)
+        self._go(event, t, events, why)
 
     def _start_traversal(self, t: float, cn: str, events: list[str], why: str,
-                         cn_b: np.ndarray | None = None) -> None:
+                         event: Event, cn_b: np.ndarray | None = None) -> None:
         if self.cn != cn:
             events.append(f"contact normal {cn}, move direction {MOVE_DIRECTION[cn]}")
         self._set_normal(cn, cn_b)
         self._reset_traversal(t)
-        self._enter(State.TACTILE_TRAVERSAL, t, events, why)
+        self._go(event, t, events, why)
 
     def _set_normal(self, cn: str, cn_b: np.ndarray | None = None) -> None:
         """C_n and lambda by name (the nearest body axis) and as body unit vectors: the
@@ -341,7 +346,7 @@ class SnamFsm:
                 self._cn_rate_rad_s += a * (step / dt - self._cn_rate_rad_s)
         u = rot.T @ self._cn_w
         self.cn_b, self.lam_b = u, np.array([-u[1], u[0]])
-        if float(u @ AXES[self.cn]) < math.cos(math.radians(50.0)):
+        if float(u @ AXES[self.cn]) < math.cos(math.radians(self.RENAME_DEG)):
             self.cn = max(AXES, key=lambda k: float(u @ AXES[k]))
             self.lam = MOVE_DIRECTION[self.cn]
         lam_w = rot @ self.lam_b
@@ -367,6 +372,7 @@ class SnamFsm:
     TOUCH_S = 0.1
     AHEAD_S = 0.1
     CONFORMED_DEG = 5.0
+    RENAME_DEG = 50.0          # C_n's axis name changes only this far from its axis
     CURVE_RATE_RAD_S = 0.05    # a held normal turning clockwise faster than this: a curve
     CURVE_TAU_S = 1.0
     NORMAL_TAU_S = 0.4
@@ -375,7 +381,8 @@ class SnamFsm:
     FACE_TURN_DEG = 15.0
     CONTINUOUS_ALIGN_RATE_RAD_S = 0.4
 
-    def _start_turning(self, t: float, sign: float, events: list[str], why: str) -> None:
+    def _start_turning(self, t: float, sign: float, events: list[str], why: str,
+                       event: Event) -> None:
         self._press_s = 0.0
         self._blocked_s = 0.0
         self.turn_sign = sign
@@ -383,7 +390,7 @@ class SnamFsm:
         self.turn_yaw = self.yaw_adm.value_unwrapped
         self.lam_carrot = 0.0
         self._lead_pos = None
-        self._enter(State.TACTILE_TURNING, t, events, why)
+        self._go(event, t, events, why)
 
     def _start_thesis_turn(self, inp: FsmInput, pos: np.ndarray, rot: np.ndarray,
                            events: list[str]) -> None:
@@ -404,14 +411,14 @@ class SnamFsm:
         cn_w = rot @ AXES[self.cn or "+X"]
         self._pivot_w = pos + reach * cn_w
         self._pivot_rb = rot.T @ (pos - self._pivot_w)
-        self._start_turning(inp.t_s, sign, events, "yaw rate above psi_dot_0")
+        self._start_turning(inp.t_s, sign, events, "yaw rate above psi_dot_0", Event.YAW_SPIKE)
         # the turn's yaw starts from the measured yaw, the frame of _pivot_rb
         self.turn_yaw = self.yaw_adm.value_unwrapped + angle_diff(
             inp.yaw_rad, self.yaw_adm.value_unwrapped)
         self.sp_xy = self._pivot_w + rot_body_to_world(self.turn_yaw) @ self._pivot_rb
 
     def _start_recover(self, t: float, pos: np.ndarray, yaw: float, events: list[str],
-                       why: str, skip: bool = False) -> None:
+                       why: str, event: Event, skip: bool = False) -> None:
         """Back away from the wall (along -C_n of the last face followed a while), then
         (``skip``: a trap such as a gap) slide ``recover_skip_m`` along its lambda past it,
         then explore back towards the wall."""
@@ -434,7 +441,7 @@ class SnamFsm:
         self.recover_target = pos - self.ms.recover_backoff_m * self.good_cn_world
         self.recover_t = t
         events.append(f"recover attempt {self.recover_attempts}: {why}")
-        self._enter(State.RECOVER, t, events, why)
+        self._go(event, t, events, why)
 
     def _give_up(self, reason: EndReason, t: float, events: list[str], pos: np.ndarray,
                  why: str) -> None:
@@ -446,7 +453,7 @@ class SnamFsm:
         knows; any contact on the way ends the mission there.
         """
         if self.ms.give_up_action == "hold":
-            self._finish(reason, t, events, pos)
+            self._finish(reason, t, events, pos, Event.GIVE_UP_HERE)
             return
         if self.last_contact_xy is not None:
             target = self.last_contact_xy - self.ms.recover_backoff_m * self.last_contact_cn_w
@@ -463,7 +470,7 @@ class SnamFsm:
         self._return_deadline_s = t + self.RETURN_TIME_FACTOR * self._return_len_m / \
             self.ctl.explore_speed_m_s + self.RETURN_SETTLE_S
         events.append(f"giving up ({why}): back to ({target[0]:.3f}, {target[1]:.3f})")
-        self._enter(State.RETURN, t, events, reason.value)
+        self._go(Event.GIVE_UP, t, events, reason.value)
 
     def _return(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
                 events: list[str]) -> None:
@@ -486,7 +493,8 @@ class SnamFsm:
             why = "safe point not reached in time: holding here"
         if why is not None:
             events.append(why)
-            self._finish(self._pending_end or EndReason.STUCK_GAVE_UP, inp.t_s, events, pos)
+            self._finish(self._pending_end or EndReason.STUCK_GAVE_UP, inp.t_s, events, pos,
+                         Event.RETURN_ENDED)
 
     def _line_carrot(self, pos: np.ndarray, dt: float, length_m: float = math.inf) -> None:
         """The setpoint on the line (``line_origin``, ``line_dir``): a carrot moving at the
@@ -513,7 +521,7 @@ class SnamFsm:
             self.visited.add(cell)
             self.no_progress_s = 0.0
             self.progress_cells_since_recover += 1
-            if self.progress_cells_since_recover >= 20:
+            if self.progress_cells_since_recover >= self.PROGRESS_CELLS_RESET:
                 self.recover_attempts = 0
         else:
             self.no_progress_s += dt
@@ -526,7 +534,7 @@ class SnamFsm:
             if self.last_xy is None:      # never stepped: hold wherever the next step is
                 self._hold_here = True
             pos = self.last_xy if self.last_xy is not None else self.sp_xy
-            self._finish(reason, t_s, events, pos)
+            self._finish(reason, t_s, events, pos, Event.STOP)
         return events
 
     def start(self, t_s: float, pos_xy: np.ndarray, yaw_rad: float) -> list[str]:
@@ -539,7 +547,7 @@ class SnamFsm:
         self.last_xy = self.sp_xy.copy()
         self.start_xy = self.sp_xy.copy()
         self._start_exploration(t_s, self.sp_xy, rot_body_to_world(yaw_rad) @ [1.0, 0.0],
-                                events, "mission start")
+                                events, "mission start", Event.START)
         return events
 
     def step(self, inp: FsmInput) -> FsmOutput:
@@ -570,38 +578,11 @@ class SnamFsm:
 
         if self.state != State.DONE and self.t_start is not None \
                 and inp.t_s - self.t_start >= self.ms.max_time_s:
-            self._finish(EndReason.MAX_TIME, inp.t_s, events, pos)
+            self._finish(EndReason.MAX_TIME, inp.t_s, events, pos, Event.MAX_TIME)
 
         st = self.state
         if st == State.EXPLORATION:
-            yaw_rate_hit = abs(inp.yaw_rate_rad_s) > th.yaw_rate_turn_rad_s
-            cn = contact_normal_from_force(f, th.f_contact_n)
-            if self.continuous and cn is None:
-                cn = self._guard_touch(inp, f)
-            if self.thesis_turning and yaw_rate_hit:
-                self._start_thesis_turn(inp, pos, rot, events)
-            elif cn is not None:
-                if self.first_contact_xy is None:
-                    self.first_contact_xy = pos.copy()
-                    events.append(f"first contact at ({pos[0]:.3f}, {pos[1]:.3f})")
-                self._start_traversal(inp.t_s, cn, events, "force above f_0", -f)
-                self._bumpless(pos, rot)
-            elif self._explore_limit_m is not None and \
-                    float((pos - self.line_origin) @ self.line_dir) > self._explore_limit_m:
-                self._start_recover(inp.t_s, pos, inp.yaw_rad, events,
-                                    "no wall where it was after a recovery")
-            elif self.first_contact_xy is None and \
-                    float(np.linalg.norm(pos - self.start_xy)) > self.ms.search_radius_m:
-                self._give_up(EndReason.NOTHING_FOUND, inp.t_s, events, pos,
-                              f"nothing touched within {self.ms.search_radius_m:g} m")
-            else:
-                if self.frontier_advance:
-                    s_proj = float((pos - self.line_origin) @ self.line_dir)
-                    self.sp_xy = self.line_origin + (s_proj + th.d_step_m) * self.line_dir
-                else:
-                    self._line_carrot(pos, dt)
-                self.yaw_sp = yaw_des
-
+            self._explore(inp, f, pos, rot, yaw_des, events)
         elif st == State.TACTILE_TRAVERSAL:
             self._traverse(inp, f, pos, rot, yaw_des, events)
             corner = self.cn != prev_cn and not self._renamed
@@ -618,13 +599,14 @@ class SnamFsm:
             if self.ms.recover_enabled and self.no_progress_s > self.ms.stuck_time_s:
                 self.no_progress_s = 0.0
                 self._start_recover(inp.t_s, pos, inp.yaw_rad, events,
-                                    f"no progress for {self.ms.stuck_time_s:g} s in contact")
+                                    f"no progress for {self.ms.stuck_time_s:g} s in contact",
+                                    Event.NO_PROGRESS)
         if (self.ms.loop_closure_enabled and self.first_contact_xy is not None
                 and self.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
                 and self.travel_m >= self.ms.loop_min_travel_m
                 and np.linalg.norm(pos - self.first_contact_xy) < self.ms.loop_tolerance_m):
             events.append(f"loop closed after {self.travel_m:.2f} m in contact")
-            self._finish(EndReason.LOOP_CLOSED, inp.t_s, events, pos)
+            self._finish(EndReason.LOOP_CLOSED, inp.t_s, events, pos, Event.LOOP_CLOSED)
 
         if self.state != State.DONE:
             self.sp_xy = frontier_bound(self.sp_xy, pos, th.d_step_m, inp.yaw_rad)
@@ -636,6 +618,43 @@ class SnamFsm:
                          None if self.lam is None else self.lam_b.copy())
 
     # ------------------------------------------------------------------ states
+    def _explore(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
+                 yaw_des: float, events: list[str]) -> None:
+        """Algorithm 1: fly the line until something pushes back (or, thesis profile, the
+        yaw rate spikes); bounded by the search radius before a first contact and, after a
+        recovery, by the margin beyond where the wall was."""
+        th = self.th
+        dt = inp.dt_s
+        yaw_rate_hit = abs(inp.yaw_rate_rad_s) > th.yaw_rate_turn_rad_s
+        cn = contact_normal_from_force(f, th.f_contact_n)
+        if self.continuous and cn is None:
+            cn = self._guard_touch(inp, f)
+        if self.thesis_turning and yaw_rate_hit:
+            self._start_thesis_turn(inp, pos, rot, events)
+        elif cn is not None:
+            if self.first_contact_xy is None:
+                self.first_contact_xy = pos.copy()
+                events.append(f"first contact at ({pos[0]:.3f}, {pos[1]:.3f})")
+            self._start_traversal(inp.t_s, cn, events, "force above f_0", Event.CONTACT,
+                                  -f)
+            self._bumpless(pos, rot)
+        elif self._explore_limit_m is not None and \
+                float((pos - self.line_origin) @ self.line_dir) > self._explore_limit_m:
+            self._start_recover(inp.t_s, pos, inp.yaw_rad, events,
+                                "no wall where it was after a recovery",
+                                Event.WALL_NOT_FOUND)
+        elif self.first_contact_xy is None and \
+                float(np.linalg.norm(pos - self.start_xy)) > self.ms.search_radius_m:
+            self._give_up(EndReason.NOTHING_FOUND, inp.t_s, events, pos,
+                          f"nothing touched within {self.ms.search_radius_m:g} m")
+        else:
+            if self.frontier_advance:
+                s_proj = float((pos - self.line_origin) @ self.line_dir)
+                self.sp_xy = self.line_origin + (s_proj + th.d_step_m) * self.line_dir
+            else:
+                self._line_carrot(pos, dt)
+            self.yaw_sp = yaw_des
+
     def _leading_guard(self) -> int:
         """The guard on the C_n side furthest along lambda."""
         c = self.geom.guard_centres_body_m()
@@ -711,7 +730,7 @@ class SnamFsm:
             # the guard has dropped into a gap narrower than the vehicle (the thesis'
             # drone stuck in a slot as wide as a guard). Hop over it.
             self._start_recover(inp.t_s, pos, inp.yaw_rad, events, "guard caught in a gap",
-                                skip=True)
+                                Event.GUARD_IN_GAP, skip=True)
             return
         # a wall ahead along lambda: a concave corner. Algorithm 3 also tests the other
         # sign (a force from behind); both profiles ignore it: with the thesis' 50-sample
@@ -778,7 +797,8 @@ class SnamFsm:
                 if self._edge_w is not None:
                     self._start_pivot(inp, pos, events)
                 else:
-                    self._start_recover(inp.t_s, pos, inp.yaw_rad, events, "contact lost")
+                    self._start_recover(inp.t_s, pos, inp.yaw_rad, events, "contact lost",
+                                        Event.CONTACT_LOST)
                 return
         if self._face_start_xy is None:
             self._face_start_xy = pos.copy()
@@ -842,7 +862,8 @@ class SnamFsm:
         rim_n = float(c_w @ cn_w) + g.guard_radius_m
         if learn:
             self._face_n = rim_n if self._face_n is None else \
-                self._face_n + 0.05 * (min(rim_n, self._face_n + 0.002) - self._face_n)
+                self._face_n + self.FACE_LEARN_GAIN * (
+                    min(rim_n, self._face_n + self.FACE_CREEP_M) - self._face_n)
         face_n = self._face_n if self._face_n is not None else rim_n
         depth = min(max(face_n - float(c_w @ cn_w), 0.0), g.guard_radius_m)
         back = math.sqrt(max(g.guard_radius_m**2 - depth**2, 0.0))
@@ -879,14 +900,14 @@ class SnamFsm:
                                                            wrap_2pi(self._yaw_hold))
         elif in_contact and not self._past_end:    # past the end the path says nothing
             self._path.append((float(pos @ lam_w), float(pos @ cn_w)))
-        if len(self._path) >= 10:
+        if len(self._path) >= self.ALIGN_MIN_SAMPLES:
             sv = np.asarray(self._path)
             span = sv[:, 0].max() - sv[:, 0].min()
             if span >= self.ALIGN_SPAN_M:
                 slope = np.polyfit(sv[:, 0] - sv[0, 0], sv[:, 1], 1)[0]
                 alpha = math.atan(float(slope))
-                if abs(alpha) > math.radians(2.0):
-                    lim = math.radians(8.0)
+                if abs(alpha) > math.radians(self.ALIGN_DEADBAND_DEG):
+                    lim = math.radians(self.ALIGN_STEP_MAX_DEG)
                     self._yaw_target = self._yaw_target - min(max(alpha, -lim), lim)
                 self._path = []
         step = (self.CONTINUOUS_ALIGN_RATE_RAD_S if self.continuous
@@ -897,11 +918,15 @@ class SnamFsm:
         # a single guard's contact moment deflects the autopilot's soft yaw loop (~0.5 Nm
         # per rad on PX4-like gains): an integral on the yaw error takes the deflection out
         err = angle_diff(wrap_2pi(self._yaw_hold), inp.yaw_rad)
-        lim = math.radians(15.0)
+        lim = math.radians(self.YAW_I_MAX_DEG)
         self._yaw_int = min(max(self._yaw_int + self.YAW_I_PER_S * err * inp.dt_s, -lim), lim)
         return self._yaw_hold + self._yaw_int
 
     YAW_I_PER_S = 0.7
+    YAW_I_MAX_DEG = 15.0           # the yaw integral's clamp
+    ALIGN_MIN_SAMPLES = 10         # path samples before a slope is fitted
+    ALIGN_DEADBAND_DEG = 2.0       # a smaller wall angle is left alone
+    ALIGN_STEP_MAX_DEG = 8.0       # the largest turn one fitted span may ask for
     ALIGN_SPAN_M = 0.25
     ALIGN_RATE_RAD_S = 0.15
 
@@ -929,9 +954,15 @@ class SnamFsm:
         self._pivot_rb = rot0.T @ (pos + press - p)
         self._pivot_guard = guard
         events.append(f"wall ended: pivot about ({p[0]:.3f}, {p[1]:.3f})")
-        self._start_turning(inp.t_s, -1.0, events, "wall ended")
+        self._start_turning(inp.t_s, -1.0, events, "wall ended", Event.WALL_ENDED)
 
     GOOD_FACE_M = 0.2
+    FACE_LEARN_GAIN = 0.05         # per tick, the face line's running estimate
+    FACE_CREEP_M = 0.002           # the most it may move outwards per tick
+    NEXT_FACE_S = 0.3              # a blocked yaw or a press held this long: the next face
+    RECOVER_ARRIVED_M = 0.03
+    RECOVER_PHASE_S = 6.0          # each recovery phase's time bound
+    PROGRESS_CELLS_RESET = 20      # new cells in contact that forgive past recoveries
     TWIST_RAD = math.radians(10.0)
     TWIST_S = 0.2
     RECOVER_SEARCH_M = 0.6
@@ -952,10 +983,11 @@ class SnamFsm:
         if self.thesis_turning:
             cn = contact_normal_from_force(f, th.f_turn_contact_n)
             if cn is not None:
-                self._start_traversal(inp.t_s, cn, events, "force above f_psi0")
+                self._start_traversal(inp.t_s, cn, events, "force above f_psi0", Event.NEXT_FACE)
                 self._bumpless(pos, rot)
             elif self.turned_rad >= math.radians(th.turn_max_deg):
-                self._start_traversal(inp.t_s, self.cn or "+X", events, "turn limit")
+                self._start_traversal(inp.t_s, self.cn or "+X", events, "turn limit",
+                                      Event.TURN_LIMIT)
             else:
                 # x_sp(k) = x_sp(k-1) in the frame that yaws about the point: the vehicle
                 # turns about the face point it was released from (see _start_thesis_turn)
@@ -967,7 +999,7 @@ class SnamFsm:
             # yaw), or presses the guard harder than the pivot does
             lagging = angle_diff(inp.yaw_rad, self.turn_yaw) > self.YAW_BLOCKED_RAD
             self._blocked_s = self._blocked_s + dt if lagging else 0.0
-            blocked = self._blocked_s >= 0.3
+            blocked = self._blocked_s >= self.NEXT_FACE_S
             self._press_s = self._press_s + dt if f_n > th.f_turn_contact_n else 0.0
             # the leading guard pushed from the C_n side: the next face (pushed from ahead
             # it is only touching an edge or a wall's end on the way round)
@@ -975,16 +1007,17 @@ class SnamFsm:
             lead = inp.guard_contact is not None and bool(inp.guard_contact[li]) and (
                 inp.guard_normal_body is None
                 or float(inp.guard_normal_body[li] @ self.cn_b) < -0.5)
-            if blocked or lead or self._press_s >= 0.3:
+            if blocked or lead or self._press_s >= self.NEXT_FACE_S:
                 self._start_traversal(inp.t_s, self.cn, events,
                                       "next face: yaw blocked" if blocked else
                                       "next face: leading guard touches" if lead else
-                                      "next face: force above f_psi0")
+                                      "next face: force above f_psi0", Event.NEXT_FACE)
                 self._bumpless(pos, rot)
                 return
         if self.turned_rad >= math.radians(th.turn_max_deg):
             self._start_recover(inp.t_s, pos, inp.yaw_rad, events,
-                                f"turned {th.turn_max_deg:g} deg without contact")
+                                f"turned {th.turn_max_deg:g} deg without contact",
+                                Event.TURN_FAILED)
             return
         # the pivot: the centre orbits the corner so the trailing guard stays on it
         rot_sp = rot_body_to_world(self.turn_yaw)
@@ -1003,8 +1036,8 @@ class SnamFsm:
 
     def _recover(self, inp: FsmInput, pos: np.ndarray, events: list[str]) -> None:
         cn_w, lam_w = self.good_cn_world, self.good_lam_world
-        near = np.linalg.norm(pos - self.recover_target) < 0.03
-        timeout = inp.t_s - self.recover_t > 6.0
+        near = np.linalg.norm(pos - self.recover_target) < self.RECOVER_ARRIVED_M
+        timeout = inp.t_s - self.recover_t > self.RECOVER_PHASE_S
         if self.recover_phase == 1 and (near or timeout):
             self.recover_phase = 2
             self.recover_t = inp.t_s
@@ -1012,7 +1045,8 @@ class SnamFsm:
         elif self.recover_phase == 2 and (near or timeout):
             self.contact_adm.reset()
             self.cn = None
-            self._start_exploration(inp.t_s, pos, cn_w, events, "recovered, back to the wall")
+            self._start_exploration(inp.t_s, pos, cn_w, events, "recovered, back to the wall",
+                                    Event.RECOVERED)
             # the wall should be about where it was: searching much further is pointless
             self._explore_limit_m = self.ms.recover_backoff_m + self.RECOVER_SEARCH_M
             return

@@ -38,6 +38,7 @@ FILE_TIERS: dict[str, str] = {
     "test_import_direction.py": "unit",
     "test_fsm.py": "unit",
     "test_fsm_continuous.py": "unit",
+    "test_fsm_table.py": "unit",
     "test_reachability.py": "unit",
     "test_imu_arms.py": "unit",
     "test_map_writer.py": "unit",
