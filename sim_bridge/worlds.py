@@ -15,6 +15,9 @@ Polygons may be given clockwise or counter-clockwise and must be simple (no self
 intersection). A malformed file raises :class:`WorldError` with one line naming the file,
 the entry and what is wrong.
 
+Each obstacle says what it is in ``kind`` (``"polygon"``, ``"wall"``, ``"circle"``, the
+file's key), so a reader that draws them (``snamd.plots``) needs no import of this module.
+
 The true surface of each obstacle (for ground-truth metrics only, never fed to the core)
 is given as segments and circles: a polygon's edges, both faces of a wall's panels, a
 circle's rim.
@@ -25,7 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -43,6 +46,7 @@ class WorldError(ValueError):
 class Polygon:
     vertices_m: tuple[tuple[float, float], ...]   # counter-clockwise after loading
     name: str = ""
+    kind: ClassVar[str] = "polygon"
 
     def edges(self) -> list[tuple[np.ndarray, np.ndarray]]:
         v = [np.asarray(p, float) for p in self.vertices_m]
@@ -58,6 +62,7 @@ class Wall:
     points_m: tuple[tuple[float, float], ...]
     thickness_m: float = DEFAULT_WALL_THICKNESS_M
     name: str = ""
+    kind: ClassVar[str] = "wall"
 
     def centre_segments(self) -> list[tuple[np.ndarray, np.ndarray]]:
         p = [np.asarray(q, float) for q in self.points_m]
@@ -69,6 +74,7 @@ class Circle:
     center_m: tuple[float, float]
     radius_m: float
     name: str = ""
+    kind: ClassVar[str] = "circle"
 
 
 Obstacle = Polygon | Wall | Circle

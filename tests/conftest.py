@@ -36,6 +36,7 @@ FILE_TIERS: dict[str, str] = {
     "test_filters.py": "unit",
     "test_frames.py": "unit",
     "test_import_direction.py": "unit",
+    "test_sim_plugins.py": "unit",
     "test_fsm.py": "unit",
     "test_fsm_continuous.py": "unit",
     "test_fsm_table.py": "unit",
