@@ -100,9 +100,6 @@ class Sensors:
         computing the attitude in between)."""
         return self._odom_clock.peek(t_s)
 
-    def arm_angles_due(self, t_s: float) -> bool:
-        return self.vehicle.has_arm_sensors and self._arm_clock.peek(t_s)
-
     def odometry(self, t_s: float, state: TrueState,
                  q_wb: tuple[float, float, float, float]) -> Odometry | None:
         """A noisy odometry sample when one is due (``odom_rate_hz``), else None.
