@@ -24,6 +24,8 @@ from sim_bridge.px4.hil import (
     QuadModel,
     QuadState,
     SensorNoise,
+    WallContact,
+    contact_wrench,
     hil_sensor_msg,
     step,
 )
@@ -36,6 +38,7 @@ from sim_bridge.px4.launcher import (
     params_script,
     why_no_build,
 )
+from sim_bridge.worlds import load_world
 from snamd.mavlink_io import MavlinkLink, Mode
 
 pytestmark = pytest.mark.px4
@@ -209,3 +212,40 @@ def test_snamd_flies_free_air_on_hil_without_contact(px4_build, tmp_path):
     (r.out / "free_air_force.json").write_text(json.dumps(force))
     assert force["contact_rows"] == 0 and force["n"] > 500
     assert force["max_n"] < 1.5
+
+
+def _facing_east(e_m: float, vel_ned=(0.0, 0.0, 0.0)) -> QuadState:
+    h = math.pi / 4                                        # yaw_ned 90 deg: facing east
+    return QuadState(pos_ned_m=np.array([0.0, e_m, -1.0]), vel_ned_m_s=np.array(vel_ned),
+                     q_frd_to_ned=np.array([math.cos(h), 0.0, 0.0, math.sin(h)]))
+
+
+def test_wall_contact_pushes_the_guards_back_and_friction_opposes_sliding():
+    """box's west face is x = 1.0 m; XPLORER's guard rims reach 0.215 m ahead."""
+    c = WallContact.for_world(load_world("box"))
+    f, m = contact_wrench(c, _facing_east(0.70))
+    assert not f.any() and not m.any()                     # 8.5 cm short of the wall
+    f, m = contact_wrench(c, _facing_east(0.789))          # both front guards 4 mm in
+    assert f[1] == pytest.approx(-2 * 300.0 * 0.004, rel=0.05) and f[0] == 0.0
+    assert m[2] == pytest.approx(0.0, abs=1e-9)            # symmetric: no yaw moment
+    f, m = contact_wrench(c, _facing_east(0.789, vel_ned=(0.1, 0.0, 0.0)))   # sliding north
+    assert f[0] == pytest.approx(-0.2 * abs(f[1]), rel=1e-6)
+
+
+def test_px4_flies_the_tactile_box_mission_on_our_physics(px4_build, tmp_path):
+    """The tactile mission flown by PX4's controllers: the daemon talks only to PX4, the
+    walls act on our HIL physics and reach snamd through PX4's estimate. Measured here:
+    one 150 s run touched 4.2 s in, pivoted at the four corners within 2-4.5 cm of the
+    box's, then did not find the closing face again (stuck_gave_up; 300 points, precision
+    88.7 %, mean error 2.3 cm, coverage 74 %); another lost contact mid-way along the third
+    face (a false "wall ended"). Asserted: the first contact and the first two corners."""
+    r = fly(px4_build, tmp_path / "m", backend="hil", world="box", max_time_s=45.0)
+    text = "\n".join(r.daemon_lines)
+    assert r.rc == 0 and r.px4_rc == 0, text[-2000:]
+    assert "first contact at" in text and "contact normal +X" in text, text[-3000:]
+    pivots = [tuple(float(v) for v in line.split("pivot about (")[1].rstrip(")").split(","))
+              for line in r.daemon_lines if "pivot about (" in line]
+    corners = np.array([[1.0, 0.5], [2.22, 0.5]])         # the box's, in the order flown
+    assert len(pivots) >= 2, text[-3000:]
+    for p, c in zip(pivots[:2], corners, strict=True):
+        assert np.hypot(*(np.array(p) - c)) < 0.06, (p, c)

@@ -28,6 +28,7 @@ import yaml
 
 from snamd.types import State
 
+from ..worlds import load_world
 from .hil import HilRun
 from .launcher import READY_FOR_TAKEOFF, STARTUP_DONE, Px4Sitl
 
@@ -69,20 +70,22 @@ class FlightResult:
 
 def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.0,
         timeout_s: float = 300.0, user_config: dict[str, Any] | None = None,
-        quiet: bool = True) -> FlightResult:
+        quiet: bool = True, world: str | None = None) -> FlightResult:
     """PX4 + ``snamd run``; PX4 (and our HIL physics) stopped whatever happens.
 
-    ``backend``: "sih" (PX4's own physics) or "hil" (sim_bridge.px4.hil's, in real time)."""
+    ``backend``: "sih" (PX4's own physics) or "hil" (sim_bridge.px4.hil's, in real time,
+    with ``world``'s obstacles against the guards)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if backend == "hil":
-        hil = HilRun(build, real_time=True).start()
+        hil = HilRun(build, real_time=True,
+                     world=load_world(world) if world else None).start()
         px4, stop_px4 = hil.px4, hil.stop
-    elif backend == "sih":
+    elif backend == "sih" and world is None:
         px4 = Px4Sitl(build).start()
         stop_px4 = px4.stop
     else:
-        raise ValueError(f"backend {backend!r}: 'sih' or 'hil'")
+        raise ValueError(f"backend {backend!r}: 'sih' (no world) or 'hil'")
     dm = None
     lines: list[str] = []
     ready = None

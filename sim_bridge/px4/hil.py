@@ -24,6 +24,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -79,8 +80,10 @@ def rotmat(q: np.ndarray) -> np.ndarray:
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
-def step(model: QuadModel, s: QuadState, u_cmd: np.ndarray, dt: float) -> QuadState:
-    """One physics step (semi-implicit Euler); the ground is z_ned = 0."""
+def step(model: QuadModel, s: QuadState, u_cmd: np.ndarray, dt: float,
+         wrench_ext: tuple[np.ndarray, np.ndarray] | None = None) -> QuadState:
+    """One physics step (semi-implicit Euler); the ground is z_ned = 0. ``wrench_ext``:
+    an external (force NED N, moment FRD N m) on the body, e.g. :func:`contact_wrench`."""
     u_cmd = np.clip(np.asarray(u_cmd, float), 0.0, 1.0)
     u = s.motor_u + (u_cmd - s.motor_u) * min(1.0, dt / model.motor_tau_s)
     thrust = model.thrust_max_n * u
@@ -90,6 +93,9 @@ def step(model: QuadModel, s: QuadState, u_cmd: np.ndarray, dt: float) -> QuadSt
     r = rotmat(s.q_frd_to_ned)
     f_ned = r @ np.array([0.0, 0.0, -thrust.sum()]) + np.array([0, 0, model.mass_kg * G_M_S2])
     f_ned -= model.drag_n_s_m * s.vel_ned_m_s
+    if wrench_ext is not None:
+        f_ned = f_ned + wrench_ext[0]
+        moment_frd = moment_frd + wrench_ext[1]
     acc = f_ned / model.mass_kg
     inertia = np.asarray(model.inertia_kg_m2)
     w = s.rates_frd_rad_s
@@ -113,6 +119,62 @@ def step(model: QuadModel, s: QuadState, u_cmd: np.ndarray, dt: float) -> QuadSt
         yaw = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
         q = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
     return QuadState(pos, vel, q, w, u, acc, s.t_s + dt)
+
+
+@dataclass(frozen=True)
+class WallContact:
+    """The world's obstacles against XPLORER's four propeller guards (discs at their rest
+    centres, snamd.vehicle's geometry): a spring-damper normal force and Coulomb friction
+    at each guard, its moment about the body's z axis included. The arms do not bend in
+    this first version (no arm feed), so the force reaches snamd only through PX4's
+    odometry."""
+
+    world: Any
+    guards_flu_m: np.ndarray           # (n, 2) guard centres, body x forward, y left
+    guard_radius_m: float
+    k_n_m: float = 300.0               # 1.25 N at 4 mm
+    c_n_s_m: float = 5.0
+    friction: float = 0.2
+
+    @classmethod
+    def for_world(cls, world) -> WallContact:
+        from snamd.config import VehicleConfig
+        from snamd.vehicle import VehicleGeometry
+        g = VehicleGeometry(VehicleConfig())
+        return cls(world, g.guard_centres_body_m(), g.guard_radius_m)
+
+
+def _yaw_ned(q: np.ndarray) -> float:
+    return math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+
+
+def contact_wrench(c: WallContact, s: QuadState, eps_m: float = 1e-4
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(force NED, moment FRD) of the walls on the guards. World ENU = the world's start +
+    PX4's local (east, north): PX4's origin is where the vehicle started."""
+    n, e, _ = s.pos_ned_m
+    pos = np.asarray(c.world.start_xy_m, float) + np.array([e, n])
+    vel = np.array([s.vel_ned_m_s[1], s.vel_ned_m_s[0]])
+    yaw = math.pi / 2 - _yaw_ned(s.q_frd_to_ned)
+    rot = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+    r_up = -float(s.rates_frd_rad_s[2])                  # yaw rate about ENU up
+    arms = c.guards_flu_m @ rot.T                        # (n, 2) guard offsets in ENU
+    centres = pos + arms
+    probe = np.concatenate([centres, centres + [eps_m, 0.0], centres + [0.0, eps_m]])
+    d_all = c.world.surface_distance_m(probe).reshape(3, -1)
+    force, torque = np.zeros(2), 0.0
+    for i in np.flatnonzero(d_all[0] < c.guard_radius_m):
+        grad = np.array([d_all[1, i] - d_all[0, i], d_all[2, i] - d_all[0, i]]) / eps_m
+        nrm = grad / max(np.linalg.norm(grad), 1e-9)        # away from the surface
+        v_c = vel + r_up * np.array([-arms[i, 1], arms[i, 0]])
+        vn = float(v_c @ nrm)
+        fn = max(0.0, c.k_n_m * (c.guard_radius_m - d_all[0, i]) - c.c_n_s_m * vn)
+        vt = v_c - vn * nrm
+        speed_t = float(np.linalg.norm(vt))
+        f = fn * nrm - (c.friction * fn * vt / speed_t if speed_t > 1e-4 else 0.0)
+        force += f
+        torque += arms[i, 0] * f[1] - arms[i, 1] * f[0]
+    return np.array([force[1], force[0], 0.0]), np.array([0.0, 0.0, -torque])
 
 
 @dataclass
@@ -185,13 +247,19 @@ class HilSimulator:
     time); without it PX4 and the physics run as fast as they can."""
 
     def __init__(self, port: int, *, model: QuadModel | None = None, real_time: bool = False,
-                 seed: int = 0, noise: SensorNoise | None = None):
+                 seed: int = 0, noise: SensorNoise | None = None,
+                 contact: WallContact | None = None):
         self.port = port
         self.model = model or QuadModel()
         self.real_time = real_time
         self.rng = np.random.default_rng(seed)
         self.noise = noise or SensorNoise()
+        self.contact = contact
         self.state = QuadState()
+        if contact is not None:           # facing the world's start heading
+            yaw_ned = math.pi / 2 - float(contact.world.start_yaw_rad)
+            self.state = QuadState(q_frd_to_ned=np.array([math.cos(yaw_ned / 2), 0.0, 0.0,
+                                                          math.sin(yaw_ned / 2)]))
         self.u = np.zeros(4)
         self.stats = HilStats()
         self.armed = False
@@ -251,7 +319,8 @@ class HilSimulator:
             # lockstep: PX4 answers each step once its modules have run it; before its
             # outputs start (boot), a short wait keeps the boot near real time
             self._receive(1.0 if self.stats.controls else STEP_US * 1e-6)
-            self.state = step(self.model, self.state, self.u, STEP_US * 1e-6)
+            wrench = None if self.contact is None else contact_wrench(self.contact, self.state)
+            self.state = step(self.model, self.state, self.u, STEP_US * 1e-6, wrench)
             self.stats.steps += 1
             if self.real_time:
                 ahead = (self.stats.steps - n0) * STEP_US * 1e-6 - (time.monotonic() - t0)
@@ -279,7 +348,7 @@ class HilRun:
     ``with HilRun(build) as run: run.px4.wait_for(READY_FOR_TAKEOFF, 60) ...``"""
 
     def __init__(self, build, *, model: QuadModel | None = None, real_time: bool = True,
-                 max_sim_s: float = 3600.0, seed: int = 0):
+                 max_sim_s: float = 3600.0, seed: int = 0, world=None):
         from .launcher import COMPANION_PARAMS, Px4Sitl
         self.model = model or QuadModel()
         self.px4 = Px4Sitl(build, airframe=10016, simulator=None, model=None,
@@ -287,6 +356,7 @@ class HilRun:
         self.real_time = real_time
         self.max_sim_s = max_sim_s
         self.seed = seed
+        self.contact = WallContact.for_world(world) if world is not None else None
         self.sim: HilSimulator | None = None
         self.error: BaseException | None = None
         self._stop = threading.Event()
@@ -296,7 +366,8 @@ class HilRun:
         self.px4.start()
         try:
             self.sim = HilSimulator(4560 + self.px4.instance, model=self.model,
-                                    real_time=self.real_time, seed=self.seed)
+                                    real_time=self.real_time, seed=self.seed,
+                                    contact=self.contact)
         except BaseException:
             self.px4.stop()
             raise
