@@ -548,3 +548,53 @@ def test_odometry_reports_the_true_state_within_noise():
     assert o.yaw_rate_rad_s == pytest.approx(st.yaw_rate_rad_s, abs=0.05)
     tilt = math.atan(np.linalg.norm(f) / (VEH.mass_kg * 9.80665))
     assert quat_tilt(o.q_wb) == pytest.approx(tilt, abs=math.radians(0.5))
+
+
+# --------------------------------------------------------------------------- the plant
+
+
+def test_plant_step_is_the_controller_the_sensors_and_the_physics_in_that_order():
+    """Plant.step = controller on the state before the step, the sensors sampled on that
+    state with the tilt the actuation implies, then one physics step: bit for bit what
+    the three parts give when joined by hand."""
+    from sim_bridge.plant import Plant
+
+    world, cfg, g = load_world("box"), SimConfig(), 9.80665
+    plant = Plant.emulated_px4(world, VEH, cfg, 7, g)
+    sim = XplorerSim(world, VEH, cfg.physics)
+    pilot = EmulatedAutopilot(cfg.autopilot, VEH.mass_kg, VEH.yaw_inertia_kg_m2)
+    sensors = Sensors(cfg.sensors, VEH, 7, height_m=cfg.physics.body_z_m)
+    for c in (plant.controller, pilot):         # into the box's wall, turning
+        c.set_setpoint((1.5, 0.2), 0.4)
+    n_odom = n_arms = touching = 0
+    for _ in range(1500):
+        s = sim.state()
+        force, torque = pilot.update(s.t_s, s)
+        q = attitude_quaternion(force, s.yaw_rad, VEH.mass_kg, g)
+        odom, arms = sensors.odometry(s.t_s, s, q), sensors.arm_angles(s.t_s, s)
+        sim.step(force, torque)
+        out = plant.step()
+        assert out.state.t_s == s.t_s and np.array_equal(out.force_world_n, force)
+        assert out.torque_z_nm == torque
+        assert out.odometry == odom and out.arm_angles == arms
+        assert (out.q_wb is None) == (odom is None)
+        n_odom += odom is not None
+        n_arms += arms is not None
+        touching += bool(s.contacts)
+    assert np.array_equal(plant.state().pos_xy_m, sim.state().pos_xy_m)
+    assert plant.state().yaw_rad == sim.state().yaw_rad
+    assert n_odom == 300 and n_arms > 0               # 3 s at 100 Hz
+    assert touching                                  # it did reach the wall
+
+
+def test_a_grounded_plant_is_not_flown_and_stays_put():
+    from sim_bridge.plant import Plant
+
+    plant = Plant.emulated_px4(load_world("empty"), VEH, SimConfig(), 0, 9.80665)
+    p0 = plant.state().pos_xy_m.copy()
+    plant.controller.set_setpoint((1.0, 1.0), 1.0)
+    for _ in range(200):
+        out = plant.step(grounded=True)
+        assert np.array_equal(out.force_world_n, np.zeros(2)) and out.torque_z_nm == 0.0
+    assert np.array_equal(plant.state().pos_xy_m, p0)
+    assert plant.controller.vel_sp_m_s == (0.0, 0.0)   # its controller never ran
