@@ -62,9 +62,6 @@ from .types import ArmAngles, MissionEvent
 
 log = logging.getLogger(__name__)
 
-
-# --------------------------------------------------------------------------- BNO055
-
 # Register map, page 0 (BST-BNO055-DS000, section 4.2/4.3).
 REG_CHIP_ID = 0x00          # reads 0xA0
 REG_SW_REV_LSB = 0x04       # 0x0311 = firmware 3.17

@@ -175,10 +175,6 @@ def oserror_text(e: OSError) -> str:
     return str(e) or type(e).__name__
 
 
-
-# --------------------------------------------------------------------------- factory
-
-
 # --------------------------------------------------------------------------- factory
 
 
@@ -193,6 +189,7 @@ def make_arm_source(cfg: ArmsConfig, n_arms: int = 4, *,
     """
     if cfg.source == "none":
         return None
+    # the sources import this module (the interface), so they are imported here
     if cfg.source == "udp":
         from .udp_arms import UdpArmSource
         return UdpArmSource(cfg, n_arms)
