@@ -56,8 +56,8 @@ def plot_mission(path_png: str | Path, *, map_points_xyz: Any, traj_t_s: Any, tr
     ``map_points_xyz`` (N, 3) or (N, 2) world-frame metres (subsampled to at most 200k for
     drawing); ``traj_t_s`` (T,), ``traj_xy_m`` (T, 2), ``traj_state`` (T,) ints of
     :class:`~snamd.types.State` (segment i is coloured by the state at sample i).
-    ``world`` is a :class:`sim_bridge.worlds.World` (simulation) or None (a real flight:
-    trajectory and map only).
+    ``world`` is a simulated world (``sim_bridge.worlds.World``: its ``obstacles`` each say
+    their ``kind``, polygon, wall or circle) or None (a real flight: trajectory and map only).
     """
     # Figure + the Agg canvas directly: no pyplot, no global backend switch, no screen
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -105,19 +105,17 @@ def plot_mission(path_png: str | Path, *, map_points_xyz: Any, traj_t_s: Any, tr
 
     # ---- true obstacles
     if world is not None:
-        from sim_bridge.worlds import Circle, Polygon, Wall
-
         drew = {"solid": False, "wall": False}
         for k, ob in enumerate(world.obstacles):
             label = ob.name or f"obstacle{k}"
-            if isinstance(ob, Polygon):
+            if ob.kind == "polygon":
                 v = np.asarray(ob.vertices_m, float)
                 ax.add_patch(PolygonPatch(v, closed=True, facecolor=OBSTACLE_FACE,
                                           edgecolor=OBSTACLE_EDGE, linewidth=1.2, zorder=1))
                 extent.append(v)
                 anchor = v.mean(0)
                 drew["solid"] = True
-            elif isinstance(ob, Wall):
+            elif ob.kind == "wall":
                 p = np.asarray(ob.points_m, float)
                 for a, b in zip(p[:-1], p[1:], strict=True):
                     quad = _wall_outline(a, b, ob.thickness_m)
@@ -132,7 +130,7 @@ def plot_mission(path_png: str | Path, *, map_points_xyz: Any, traj_t_s: Any, tr
                 mid = len(p) // 2
                 anchor = (p[mid - 1] + p[mid]) / 2 if len(p) > 1 else p[0]
                 drew["wall"] = True
-            elif isinstance(ob, Circle):
+            elif ob.kind == "circle":
                 c = np.asarray(ob.center_m, float)
                 ax.add_patch(CirclePatch(c, ob.radius_m, facecolor=OBSTACLE_FACE,
                                          edgecolor=OBSTACLE_EDGE, linewidth=1.2, zorder=1))
@@ -141,10 +139,10 @@ def plot_mission(path_png: str | Path, *, map_points_xyz: Any, traj_t_s: Any, tr
                 drew["solid"] = True
             else:
                 continue
-            off = (0, 6) if isinstance(ob, Wall) else (0, 0)   # keep wall labels off the wall
+            off = (0, 6) if ob.kind == "wall" else (0, 0)   # keep wall labels off the wall
             ax.annotate(label, anchor, xytext=off, textcoords="offset points", fontsize=8,
                         color="#555555", ha="center",
-                        va="bottom" if isinstance(ob, Wall) else "center", zorder=3)
+                        va="bottom" if ob.kind == "wall" else "center", zorder=3)
         if drew["solid"]:
             handles.append(Patch(facecolor=OBSTACLE_FACE, edgecolor=OBSTACLE_EDGE,
                                  label="true obstacle"))

@@ -25,7 +25,8 @@ Outputs in ``--out`` (as ``snamd sim``): ``map.ply``, ``trajectory.csv``, ``metr
 ``map.png`` (with matplotlib), and ``replay.json``. Metrics need no ground truth (flight
 time, points, bytes per second, end reason, loop closure, map bounding box); when the
 recording names a bundled or still existing world of a simulated flight, the ground-truth
-map metrics are added through ``sim_bridge.metrics`` (optional import).
+map metrics are added by the simulator's ground-truth hook (``sim_bridge.ground_truth``,
+found through the ``snamd.ground_truth`` entry points: snamd imports no sim_bridge).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ import json
 import math
 import sys
 from dataclasses import dataclass
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +59,8 @@ from .recorder import (
     read_recording,
 )
 from .types import EndReason, MissionEvent, State, StepOutput, recovery_count
+
+GROUND_TRUTH_GROUP = "snamd.ground_truth"
 
 __all__ = ["ReplayResult", "add_replay_arguments", "cmd_replay", "replay", "replay_config"]
 
@@ -133,26 +137,25 @@ def _step_mismatch(got: StepOutput, want: StepOutput) -> str | None:
     return None
 
 
-def _world_for(meta: dict[str, Any], notes: list[str]) -> Any:
+def _ground_truth() -> Any:
+    """The simulator's ground-truth hook (``world_for_recording``, ``mission_metrics``),
+    found through the ``snamd.ground_truth`` entry points; None when it is not installed."""
+    for ep in sorted(entry_points(group=GROUND_TRUTH_GROUP), key=lambda e: e.name):
+        try:
+            return ep.load()
+        except ImportError:  # pragma: no cover - a plug-in whose package is not installed
+            continue
+    return None
+
+
+def _world_for(meta: dict[str, Any], notes: list[str], gt: Any) -> Any:
     """The simulated flight's world, for ground-truth metrics; None if unknown."""
     if meta.get("source") not in ("sim", "demo") or not meta.get("world"):
         return None
-    try:
-        from sim_bridge.worlds import WorldError, bundled_worlds, load_world
-    except ImportError:
+    if gt is None:
         notes.append("sim_bridge not installed: no ground-truth metrics")
         return None
-    src, name = meta.get("world_source"), meta["world"]
-    try:
-        if src and Path(src).is_file():
-            return load_world(src)
-        if name in bundled_worlds():
-            return load_world(name)
-    except (WorldError, OSError) as e:
-        notes.append(f"world {name!r} not loadable ({e}): no ground-truth metrics")
-        return None
-    notes.append(f"world {name!r} not found: no ground-truth metrics")
-    return None
+    return gt.world_for_recording(meta, notes)
 
 
 def _bbox(pts: np.ndarray) -> dict[str, Any] | None:
@@ -278,10 +281,9 @@ def replay(recording: str | Path | Recording, out_dir: str | Path, *,
         "map_bbox": _bbox(pts),
         "config": _jsonable(dataclasses.asdict(cfg)),
     }
-    world = _world_for(meta, notes)
-    try:
-        from sim_bridge.metrics import compute_mission_metrics
-    except ImportError:
+    gt = _ground_truth()
+    world = _world_for(meta, notes, gt)
+    if gt is None:
         metrics = _jsonable({
             "world": meta.get("world"), "profile": cfg.profile, "seed": meta.get("seed"),
             "end_reason": end_reason, "loop_closed": end_reason == EndReason.LOOP_CLOSED,
@@ -290,7 +292,7 @@ def replay(recording: str | Path | Recording, out_dir: str | Path, *,
                     "bytes_per_s": map_bytes / flight_time if flight_time > 0 else None},
             **extra})
     else:
-        metrics = compute_mission_metrics(
+        metrics = gt.mission_metrics(
             world, pts, flight_time_s=flight_time, map_bytes=map_bytes, contact_latency_s=None,
             loop_closed=end_reason == EndReason.LOOP_CLOSED, end_reason=end_reason,
             profile=cfg.profile, seed=meta.get("seed"), world_name=meta.get("world"),

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # Still importing sim_bridge, owned by another session of the redesign (issue 10 item 5):
 # the lead moves them behind snamd's own interfaces; each entry must go when its import does
 # (the test fails on a stale entry too).
-KNOWN = {"snamd/replay.py", "snamd/plots.py"}
+KNOWN: set[str] = set()
 
 
 def sim_bridge_imports(path: Path) -> list[int]:
