@@ -98,6 +98,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else default_out(args.world)
     if out.exists() and not out.is_dir():
         return fail(f"--out: {out} exists and is not a folder")
+    if args.autopilot == "px4":
+        from .px4.flight import cmd_demo_px4
+        return cmd_demo_px4(args, out, stop)
     print(f"snamd demo: world {args.world}, speed {args.speed:g}x -> {out}/", flush=True)
     print("  sim autopilot and daemon talk MAVLink over UDP loopback; progress follows",
           flush=True)
@@ -173,6 +176,12 @@ def add_demo_command(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--max-time", type=float, default=None, help="mission time limit, s")
     d.add_argument("--quiet", action="store_true", help="no progress lines")
+    d.add_argument("--autopilot", choices=("sim", "px4"), default="sim",
+                   help="sim: the PX4-like sim autopilot; px4: real PX4 SITL flying our "
+                        "physics over HIL (docs/px4-sitl.md)")
+    d.add_argument("--px4", default=None, metavar="BUILD_DIR",
+                   help="PX4 px4_sitl_default build (default $SNAMD_PX4, else "
+                        "~/.cache/snamd/px4/build/px4_sitl_default)")
     d.set_defaults(func=cmd_demo)
 
 

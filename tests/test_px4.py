@@ -249,3 +249,13 @@ def test_px4_flies_the_tactile_box_mission_on_our_physics(px4_build, tmp_path):
     assert len(pivots) >= 2, text[-3000:]
     for p, c in zip(pivots[:2], corners, strict=True):
         assert np.hypot(*(np.array(p) - c)) < 0.06, (p, c)
+
+
+def test_demo_autopilot_px4_without_a_build_fails_in_one_line(tmp_path, monkeypatch, capsys):
+    from snamd.cli import main as cli_main
+    monkeypatch.setenv("SNAMD_PX4", str(tmp_path / "nowhere"))
+    rc = cli_main(["demo", "--autopilot", "px4", "--world", "box", "--out",
+                   str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1
+    assert "no PX4 build at" in err and "nowhere" in err

@@ -13,11 +13,15 @@ force estimate while nothing can be touched, against f_0 (``thresholds.f_contact
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import json
 import math
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,11 +74,13 @@ class FlightResult:
 
 def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.0,
         timeout_s: float = 300.0, user_config: dict[str, Any] | None = None,
-        quiet: bool = True, world: str | None = None) -> FlightResult:
+        quiet: bool = True, world: str | None = None,
+        stop: threading.Event | None = None) -> FlightResult:
     """PX4 + ``snamd run``; PX4 (and our HIL physics) stopped whatever happens.
 
     ``backend``: "sih" (PX4's own physics) or "hil" (sim_bridge.px4.hil's, in real time,
-    with ``world``'s obstacles against the guards)."""
+    with ``world``'s obstacles against the guards). ``stop`` set: SIGTERM to the daemon
+    (it holds and writes its files), then PX4 is stopped."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if backend == "hil":
@@ -101,6 +107,14 @@ def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.
                               process_group=0)
         t_end = time.monotonic() + timeout_s
         assert dm.stdout is not None
+        if stop is not None:
+            def pass_stop(p=dm) -> None:
+                while p.poll() is None:
+                    if stop.wait(0.2):
+                        with contextlib.suppress(ProcessLookupError):
+                            p.send_signal(signal.SIGTERM)
+                        return
+            threading.Thread(target=pass_stop, daemon=True).start()
         for raw in dm.stdout:
             line = raw.decode(errors="replace").rstrip()
             lines.append(line)
@@ -144,3 +158,75 @@ def free_air_force(trajectory_csv: Path, *,
     return {"n": int(a.size), "p50_n": float(np.percentile(a, 50)),
             "p99_n": float(np.percentile(a, 99)), "max_n": float(a.max()),
             "contact_rows": contact_rows}
+
+
+def run_px4_demo(world: str, out: Path, *, build: str | None = None,
+                 max_time_s: float | None = None, user_config: dict[str, Any] | None = None,
+                 quiet: bool = False, stop: threading.Event | None = None) -> dict[str, Any]:
+    """``snamd demo --autopilot px4``: the world flown by real PX4 over our HIL physics;
+    ground-truth metrics into metrics.json (the daemon's own under "daemon"), map.png.
+    RuntimeError (one line) without a PX4 build or when the daemon failed."""
+    from snamd.map_writer import read_ply_points
+    from snamd.mission_log import write_metrics, write_plot
+    from snamd.types import EndReason
+
+    from ..demo import _read_trajectory
+    from ..metrics import compute_mission_metrics
+    from .launcher import find_build, why_no_build
+
+    px4_build = find_build(build)
+    if px4_build is None:
+        raise RuntimeError(why_no_build(build))
+    t0 = time.monotonic()
+    r = fly(px4_build, out, backend="hil", world=world, max_time_s=max_time_s or 600.0,
+            timeout_s=(max_time_s or 600.0) + 240.0, user_config=user_config, quiet=quiet,
+            stop=stop)
+    try:
+        dm = json.loads((r.out / "metrics.json").read_text())
+    except (OSError, ValueError) as e:
+        raise RuntimeError(f"the daemon left no readable metrics.json (exit {r.rc}: {e})"
+                           ) from None
+    w = load_world(world)
+    # PX4's local origin is where the vehicle started: the daemon's frame is the world's
+    # shifted by the start (sim_bridge.px4.hil.contact_wrench places the walls the same way)
+    start = np.array([*w.start_xy_m, 0.0])
+    pts = np.asarray(read_ply_points(r.out / "map.ply"), float).reshape(-1, 3) + start
+    end = dm.get("end_reason")
+    metrics = compute_mission_metrics(
+        w, pts, flight_time_s=float(dm.get("flight_time_s") or 0.0),
+        map_bytes=(r.out / "map.ply").stat().st_size, loop_closed=bool(dm.get("loop_closed")),
+        end_reason=EndReason(end) if end else None, profile=dm.get("profile"),
+        world_name=w.name,
+        extra={"source": "demo", "autopilot": "px4", "px4_build": str(px4_build),
+               "px4_ready_s": r.px4_ready_s, "wall_time_s": time.monotonic() - t0,
+               "daemon": {k: v for k, v in dm.items() if k != "config"},
+               "config": dm.get("config")})
+    write_metrics(r.out / "metrics.json", metrics)
+    traj = _read_trajectory(r.out / "trajectory.csv")
+    traj.xy = [(x + start[0], y + start[1]) for x, y in traj.xy]
+    write_plot(r.out / "map.png", traj, pts, w,
+               f"demo {w.name} - PX4 SITL (HIL) - {end or ''}")
+    return metrics
+
+
+def cmd_demo_px4(args, out: Path, stop) -> int:
+    """``snamd demo --autopilot px4`` (sim_bridge/commands.py hands over): exit code."""
+    from snamd.cli import fail
+    from snamd.config import read_config_mapping
+
+    from ..metrics import format_summary_table
+
+    if args.speed != 1.0:
+        return fail("--speed: PX4 over HIL runs in real time (1x only)")
+    user = read_config_mapping(args.config) if args.config else {}
+    if args.profile:
+        user["profile"] = args.profile
+    print(f"snamd demo: world {args.world}, PX4 SITL over HIL -> {out}/", flush=True)
+    try:
+        metrics = run_px4_demo(args.world, out, build=args.px4, max_time_s=args.max_time,
+                               user_config=user, quiet=args.quiet, stop=stop.event)
+    except (RuntimeError, OSError, ValueError) as e:
+        return fail(f"demo failed: {e}", 1)
+    print(format_summary_table(metrics))
+    print(f"outputs in {out}/ (map.ply, map.png, trajectory.csv, metrics.json, px4.log)")
+    return 0
