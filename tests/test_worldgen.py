@@ -295,10 +295,11 @@ def test_cli_rejects_bad_arguments_in_one_line_with_code_2(tmp_path, capsys, arg
 
 def test_suite_success_criterion_and_budget():
     ws = _suite()
-    ok = {"loop_closed": True, "coverage": 0.95, "precision": 0.98, "mean_error_m": 0.005}
-    assert ws.succeeded(ok)
-    for k, bad in (("loop_closed", False), ("coverage", 0.949), ("precision", 0.979),
-                   ("mean_error_m", 0.0051), ("coverage", None)):
+    ok = {"loop_closed": True, "coverage": 0.80, "reach_coverage": 0.95, "precision": 0.98,
+          "mean_error_m": 0.005}
+    assert ws.succeeded(ok)     # judged on the reachable outline, not on the plain coverage
+    for k, bad in (("loop_closed", False), ("reach_coverage", 0.949), ("precision", 0.979),
+                   ("mean_error_m", 0.0051), ("reach_coverage", None)):
         assert not ws.succeeded({**ok, k: bad}), k
     box = load_world("box")
     assert math.isclose(outline_length_m(box), 4.44)
@@ -313,6 +314,7 @@ def test_suite_worker_flies_one_generated_world(tmp_path):
     assert row["world"] == "round-0005" and row["max_time_s"] == 12.0
     assert row["flight_time_s"] <= 12.5
     assert row["points"] > 0 and row["precision"] is not None and row["coverage"] > 0
+    assert row["reachable"] == 1.0 and 0 < row["reach_coverage"] <= 1.0   # convex: all
     assert row["final_distance_m"] < ws.AWAY_M and not row["ended_away"]
     assert (tmp_path / "round-0005_s0" / "world.yaml").is_file()
     table = ws.summary_table([row])
