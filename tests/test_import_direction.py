@@ -12,12 +12,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# Still importing sim_bridge, owned by another session of the redesign (issue 10 item 5):
-# the lead moves them behind snamd's own interfaces; each entry must go when its import does
-# (the test fails on a stale entry too).
-KNOWN: set[str] = set()
-
-
 def sim_bridge_imports(path: Path) -> list[int]:
     """Line numbers of the imports of sim_bridge (or a submodule) in one source file."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
@@ -51,7 +45,4 @@ def test_no_snamd_module_imports_sim_bridge():
         lines = sim_bridge_imports(path)
         if lines:
             found[path.relative_to(ROOT).as_posix()] = lines
-    new = {f: ln for f, ln in found.items() if f not in KNOWN}
-    assert not new, f"snamd must not import sim_bridge: {new}"
-    stale = KNOWN - set(found)
-    assert not stale, f"no longer import sim_bridge, drop them from KNOWN: {sorted(stale)}"
+    assert not found, f"snamd must not import sim_bridge: {found}"
