@@ -61,9 +61,9 @@ COLUMNS = ("world", "profile", "end reason", "loop closed", "flight time [s]", "
            "bytes/s", "contact latency [s]", "notes")
 
 
-def fly(job: tuple[str, str, int, float | None, str]) -> dict[str, Any]:
+def fly(job: tuple[str, str, int, float | None, str, str | None]) -> dict[str, Any]:
     """One mission (in a worker); returns the row's figures."""
-    world_name, profile, seed, max_time_s, out_root = job
+    world_name, profile, seed, max_time_s, out_root, config = job
     from sim_bridge.mission import run_sim
     from sim_bridge.worlds import load_world
     from snamd.config import load_config
@@ -71,7 +71,8 @@ def fly(job: tuple[str, str, int, float | None, str]) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     out = Path(out_root) / f"{world_name}_{profile}"
-    res = run_sim(load_world(world_name), load_config(None, profile), out, seed=seed,
+    cfg = load_config(config if profile == "snamd" else None, profile)
+    res = run_sim(load_world(world_name), cfg, out, seed=seed,
                   max_time_s=max_time_s, write_png=False, record=False)
     wall = time.perf_counter() - t0
     m = res.metrics
@@ -209,7 +210,14 @@ def main(argv: list[str] | None = None) -> int:
                          "profile's mission.max_time_s)")
     ap.add_argument("--keep", type=Path, default=None,
                     help="keep the mission output folders here")
+    ap.add_argument("--profiles", default=",".join(PROFILES),
+                    help="which profiles to fly (default: thesis,snamd)")
+    ap.add_argument("--config", default=None,
+                    help="a config YAML laid over the snamd profile (e.g. a candidate change)")
     args = ap.parse_args(argv)
+    profiles = tuple(p for p in PROFILES if p in args.profiles.split(","))
+    if not profiles:
+        ap.error(f"--profiles: none of {', '.join(PROFILES)}")
 
     worlds = bundled_worlds()
     order = [w for w in worlds if w != EMPTY_WORLD] + \
@@ -220,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         seeds = parse_seeds(args.seeds)
         other = parse_seeds(args.other_seeds) if args.other_seeds else seeds
         jobs = [(w, p, seed, EMPTY_TIME_S if w == EMPTY_WORLD else args.max_time,
-                 str(Path(out_root) / f"seed{seed}")) for w in order for p in PROFILES
+                 str(Path(out_root) / f"seed{seed}"), args.config) for w in order for p in profiles
                 for seed in (seeds if w == "box" else other)]
         # the long missions first
         run_order = sorted(jobs, key=lambda j: (j[0] == EMPTY_WORLD, j[1] != "thesis"))
@@ -238,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     for w in order:
         if w == "box":
             rows.append(THESIS_BOX)
-        rows += [sorted(results[(w, p)], key=lambda r: r["seed"]) for p in PROFILES]
+        rows += [sorted(results[(w, p)], key=lambda r: r["seed"]) for p in profiles]
     table = markdown_table(rows)
     cmd = "benchmarks/compare_thesis.py " + " ".join(shlex.quote(a) for a in
                                                      (argv if argv is not None

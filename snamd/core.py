@@ -40,36 +40,6 @@ from .vehicle import VehicleGeometry
 
 _EMPTY = np.zeros((0, 3))
 
-# The state machine's event lines (snamd/fsm.py, plain text so far) by how they begin: the
-# one place an event's kind is read from its text, until fsm.py emits MissionEvents itself.
-_FSM_EVENT_KINDS = (
-    ("state ", EventKind.STATE_CHANGE),
-    ("recover attempt ", EventKind.RECOVER_ATTEMPT),
-    ("first contact at ", EventKind.CONTACT),
-    ("wall ended: pivot about ", EventKind.CORNER),
-    ("stuck: ", EventKind.GIVE_UP),
-    ("giving up ", EventKind.GIVE_UP),
-    ("loop closed after ", EventKind.LOOP_CLOSED),
-    ("touched something on the way back", EventKind.RETURN_END),
-    ("back at the safe point", EventKind.RETURN_END),
-    ("safe point not reached in time", EventKind.RETURN_END),
-)
-
-
-def fsm_event(text: str) -> MissionEvent:
-    """A state-machine event line with its kind (NOTE for a line not in the table: a log
-    line never stops a flight; test_core checks that every line fsm.py writes has one)."""
-    if isinstance(text, MissionEvent):
-        return text
-    if text.startswith("contact normal "):      # a new face, or a concave corner's
-        kind = EventKind.CORNER if text.endswith("(concave corner)") else EventKind.CONTACT
-        return MissionEvent(kind, text)
-    for prefix, kind in _FSM_EVENT_KINDS:
-        if text.startswith(prefix):
-            return MissionEvent(kind, text)
-    return MissionEvent(EventKind.NOTE, text)
-
-
 class Core:
     def __init__(self, cfg: SnamConfig):
         from .wrench import WrenchEstimator  # local: keeps import order obvious
@@ -108,7 +78,7 @@ class Core:
 
     def stop(self, t_s: float, reason: EndReason = EndReason.STOPPED) -> list[MissionEvent]:
         """End the mission from outside (pilot, signal, end of recording): hold."""
-        return [fsm_event(e) for e in self.fsm.stop(t_s, reason)]
+        return self.fsm.stop(t_s, reason)
 
     def step(self, t_s: float, odom: Odometry, arms: ArmAngles | None = None,
              armed: bool = True) -> StepOutput:
@@ -144,7 +114,7 @@ class Core:
         out = self.fsm.step(FsmInput(t_s, dt, pos[:2], yaw, yaw_rate_f, f_filt, guards,
                                      None if arm_f is None else arm_f.bend_rad,
                                      None if guards is None else arm_f.guard_normal_body))
-        events += [fsm_event(e) for e in out.events]
+        events += out.events      # typed by the state machine itself (MissionEvent)
 
         # mapping hysteresis (lab code: on above f_map, off when both components < f_map_stop)
         th = self.cfg.thresholds

@@ -114,7 +114,7 @@ from .config import SnamConfig
 from .control import ContactAdmittance, YawAdmittance, frontier_bound
 from .frames import angle_diff, rot_body_to_world, wrap_2pi
 from .fsm_table import Event, next_state
-from .types import EndReason, State
+from .types import EndReason, EventKind, MissionEvent, State
 from .vehicle import VehicleGeometry
 
 AXES = {"+X": np.array([1.0, 0.0]), "-X": np.array([-1.0, 0.0]),
@@ -167,7 +167,7 @@ class FsmOutput:
     corner: bool = False                   # lambda changed this tick (BlockMapper)
     face_id: int = 0                       # a new face: new traversal or a new C_n
     prev_contact_normal: str | None = None
-    events: list[str] = field(default_factory=list)
+    events: list[MissionEvent] = field(default_factory=list)
     end_reason: EndReason | None = None
     contact_normal_body: np.ndarray | None = None  # C_n as a body unit vector (any angle)
     move_dir_body: np.ndarray | None = None        # lambda as a body unit vector
@@ -251,33 +251,35 @@ class SnamFsm:
         self.last_xy: np.ndarray | None = None
 
     # ------------------------------------------------------------------ helpers
-    def _go(self, event: Event, t: float, events: list[str], why: str = "") -> None:
+    def _go(self, event: Event, t: float, events: list[MissionEvent], why: str = "") -> None:
         """Take the table's transition for ``event`` (snamd/fsm_table.py); the caller has
         set up the next state's memory."""
         state = next_state(self.state, event)
         if state != self.state:
-            events.append(f"state {self.state.name} -> {state.name}" + (f" ({why})" if why else ""))
+            events.append(MissionEvent(EventKind.STATE_CHANGE, f"state {self.state.name} -> "
+                                       f"{state.name}" + (f" ({why})" if why else "")))
         self.state = state
         self.t_state = t
 
-    def _finish(self, reason: EndReason, t: float, events: list[str], pos: np.ndarray,
+    def _finish(self, reason: EndReason, t: float, events: list[MissionEvent], pos: np.ndarray,
                 event: Event) -> None:
         self.end_reason = reason
         self.sp_xy = pos.copy()
         self._go(event, t, events, reason.value)
 
     def _start_exploration(self, t: float, pos: np.ndarray, direction: np.ndarray,
-                           events: list[str], why: str, event: Event) -> None:
+                           events: list[MissionEvent], why: str, event: Event) -> None:
         self.line_origin = pos.copy()
         self.line_dir = direction / np.linalg.norm(direction)
         self.carrot_s = 0.0
         self._explore_limit_m: float | None = None
         self._go(event, t, events, why)
 
-    def _start_traversal(self, t: float, cn: str, events: list[str], why: str,
+    def _start_traversal(self, t: float, cn: str, events: list[MissionEvent], why: str,
                          event: Event, cn_b: np.ndarray | None = None) -> None:
         if self.cn != cn:
-            events.append(f"contact normal {cn}, move direction {MOVE_DIRECTION[cn]}")
+            events.append(MissionEvent(EventKind.CONTACT, f"contact normal {cn}, move "
+                                       f"direction {MOVE_DIRECTION[cn]}"))
         self._set_normal(cn, cn_b)
         self._reset_traversal(t)
         self._go(event, t, events, why)
@@ -381,7 +383,7 @@ class SnamFsm:
     FACE_TURN_DEG = 15.0
     CONTINUOUS_ALIGN_RATE_RAD_S = 0.4
 
-    def _start_turning(self, t: float, sign: float, events: list[str], why: str,
+    def _start_turning(self, t: float, sign: float, events: list[MissionEvent], why: str,
                        event: Event) -> None:
         self._press_s = 0.0
         self._blocked_s = 0.0
@@ -393,7 +395,7 @@ class SnamFsm:
         self._go(event, t, events, why)
 
     def _start_thesis_turn(self, inp: FsmInput, pos: np.ndarray, rot: np.ndarray,
-                           events: list[str]) -> None:
+                           events: list[MissionEvent]) -> None:
         """Algorithm 2 entered on the yaw-rate spike: yaw at psi_dot_c about *the point*.
 
         The pseudo-code holds the position setpoint (x_sp(k) = x_sp(k-1)); the text and the
@@ -417,7 +419,7 @@ class SnamFsm:
             inp.yaw_rad, self.yaw_adm.value_unwrapped)
         self.sp_xy = self._pivot_w + rot_body_to_world(self.turn_yaw) @ self._pivot_rb
 
-    def _start_recover(self, t: float, pos: np.ndarray, yaw: float, events: list[str],
+    def _start_recover(self, t: float, pos: np.ndarray, yaw: float, events: list[MissionEvent],
                        why: str, event: Event, skip: bool = False) -> None:
         """Back away from the wall (along -C_n of the last face followed a while), then
         (``skip``: a trap such as a gap) slide ``recover_skip_m`` along its lambda past it,
@@ -426,7 +428,8 @@ class SnamFsm:
             self._give_up(EndReason.STUCK_GAVE_UP, t, events, pos, why)
             return
         if self.recover_attempts >= self.ms.recover_max_attempts:
-            events.append(f"stuck: {why}; {self.recover_attempts} recoveries did not help")
+            events.append(MissionEvent(EventKind.GIVE_UP, f"stuck: {why}; "
+                                       f"{self.recover_attempts} recoveries did not help"))
             self._give_up(EndReason.STUCK_GAVE_UP, t, events, pos, why)
             return
         self.recover_attempts += 1
@@ -440,10 +443,11 @@ class SnamFsm:
         self._recover_skip_m = self.ms.recover_skip_m if skip else 0.0
         self.recover_target = pos - self.ms.recover_backoff_m * self.good_cn_world
         self.recover_t = t
-        events.append(f"recover attempt {self.recover_attempts}: {why}")
+        events.append(MissionEvent(EventKind.RECOVER_ATTEMPT,
+                                   f"recover attempt {self.recover_attempts}: {why}"))
         self._go(event, t, events, why)
 
-    def _give_up(self, reason: EndReason, t: float, events: list[str], pos: np.ndarray,
+    def _give_up(self, reason: EndReason, t: float, events: list[MissionEvent], pos: np.ndarray,
                  why: str) -> None:
         """End the mission safely: fly back to the safe point first (``give_up_action``).
 
@@ -469,11 +473,12 @@ class SnamFsm:
         self.carrot_s = 0.0
         self._return_deadline_s = t + self.RETURN_TIME_FACTOR * self._return_len_m / \
             self.ctl.explore_speed_m_s + self.RETURN_SETTLE_S
-        events.append(f"giving up ({why}): back to ({target[0]:.3f}, {target[1]:.3f})")
+        events.append(MissionEvent(EventKind.GIVE_UP, f"giving up ({why}): back to "
+                                   f"({target[0]:.3f}, {target[1]:.3f})"))
         self._go(Event.GIVE_UP, t, events, reason.value)
 
     def _return(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
-                events: list[str]) -> None:
+                events: list[MissionEvent]) -> None:
         """Fly the straight line back at the exploration speed, yaw held; the mission ends
         on arrival, on anything in the way (safer to stop beside it than push on) or at the
         deadline (twice the flight time at that speed, plus a settle).
@@ -492,7 +497,7 @@ class SnamFsm:
         elif inp.t_s >= self._return_deadline_s:
             why = "safe point not reached in time: holding here"
         if why is not None:
-            events.append(why)
+            events.append(MissionEvent(EventKind.RETURN_END, why))
             self._finish(self._pending_end or EndReason.STUCK_GAVE_UP, inp.t_s, events, pos,
                          Event.RETURN_ENDED)
 
@@ -527,9 +532,9 @@ class SnamFsm:
             self.no_progress_s += dt
 
     # ------------------------------------------------------------------ step
-    def stop(self, t_s: float, reason: EndReason = EndReason.STOPPED) -> list[str]:
+    def stop(self, t_s: float, reason: EndReason = EndReason.STOPPED) -> list[MissionEvent]:
         """End the mission from outside: hold where the vehicle last was."""
-        events: list[str] = []
+        events: list[MissionEvent] = []
         if self.state != State.DONE:
             if self.last_xy is None:      # never stepped: hold wherever the next step is
                 self._hold_here = True
@@ -537,9 +542,9 @@ class SnamFsm:
             self._finish(reason, t_s, events, pos, Event.STOP)
         return events
 
-    def start(self, t_s: float, pos_xy: np.ndarray, yaw_rad: float) -> list[str]:
+    def start(self, t_s: float, pos_xy: np.ndarray, yaw_rad: float) -> list[MissionEvent]:
         """Begin the mission at the current pose, exploring along the body's +x."""
-        events: list[str] = []
+        events: list[MissionEvent] = []
         self.t_start = t_s
         self.yaw_adm.reset(yaw_rad)
         self.yaw_sp = wrap_2pi(yaw_rad)
@@ -551,7 +556,7 @@ class SnamFsm:
         return events
 
     def step(self, inp: FsmInput) -> FsmOutput:
-        events: list[str] = []
+        events: list[MissionEvent] = []
         pos = np.asarray(inp.pos_xy_m, float)
         if self._hold_here:
             self._hold_here = False
@@ -605,7 +610,8 @@ class SnamFsm:
                 and self.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
                 and self.travel_m >= self.ms.loop_min_travel_m
                 and np.linalg.norm(pos - self.first_contact_xy) < self.ms.loop_tolerance_m):
-            events.append(f"loop closed after {self.travel_m:.2f} m in contact")
+            events.append(MissionEvent(EventKind.LOOP_CLOSED,
+                                       f"loop closed after {self.travel_m:.2f} m in contact"))
             self._finish(EndReason.LOOP_CLOSED, inp.t_s, events, pos, Event.LOOP_CLOSED)
 
         if self.state != State.DONE:
@@ -619,7 +625,7 @@ class SnamFsm:
 
     # ------------------------------------------------------------------ states
     def _explore(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
-                 yaw_des: float, events: list[str]) -> None:
+                 yaw_des: float, events: list[MissionEvent]) -> None:
         """Algorithm 1: fly the line until something pushes back (or, thesis profile, the
         yaw rate spikes); bounded by the search radius before a first contact and, after a
         recovery, by the margin beyond where the wall was."""
@@ -634,7 +640,8 @@ class SnamFsm:
         elif cn is not None:
             if self.first_contact_xy is None:
                 self.first_contact_xy = pos.copy()
-                events.append(f"first contact at ({pos[0]:.3f}, {pos[1]:.3f})")
+                events.append(MissionEvent(EventKind.CONTACT,
+                                       f"first contact at ({pos[0]:.3f}, {pos[1]:.3f})"))
             self._start_traversal(inp.t_s, cn, events, "force above f_0", Event.CONTACT,
                                   -f)
             self._bumpless(pos, rot)
@@ -709,7 +716,7 @@ class SnamFsm:
         return self.lam_carrot
 
     def _traverse(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
-                  yaw_des: float, events: list[str]) -> None:
+                  yaw_des: float, events: list[MissionEvent]) -> None:
         th = self.th
         self._renamed = False
         if self.continuous:
@@ -737,7 +744,8 @@ class SnamFsm:
         # moving average the old wall, now behind, is still in the filter and flips C_n
         # back on the next tick (15 flips in 0.28 s were measured).
         if new_cn is not None and new_cn != self.cn and new_cn == self.lam:
-            events.append(f"contact normal {self.cn} -> {new_cn} (concave corner)")
+            events.append(MissionEvent(EventKind.CORNER,
+                                       f"contact normal {self.cn} -> {new_cn} (concave corner)"))
             self._set_normal(new_cn, None if not self.continuous else self.lam_b)
             self._reset_traversal(inp.t_s)
             self._bumpless(pos, rot)
@@ -930,7 +938,7 @@ class SnamFsm:
     ALIGN_SPAN_M = 0.25
     ALIGN_RATE_RAD_S = 0.15
 
-    def _start_pivot(self, inp: FsmInput, pos: np.ndarray, events: list[str]) -> None:
+    def _start_pivot(self, inp: FsmInput, pos: np.ndarray, events: list[MissionEvent]) -> None:
         """The face ended: pivot clockwise about its edge, where the guard last touched.
 
         The pivot guard is the trailing one, which left the face last, at its edge: turning
@@ -953,7 +961,8 @@ class SnamFsm:
         press = to_edge / n * self.PIVOT_PRESS_M if n > 1e-6 else np.zeros(2)
         self._pivot_rb = rot0.T @ (pos + press - p)
         self._pivot_guard = guard
-        events.append(f"wall ended: pivot about ({p[0]:.3f}, {p[1]:.3f})")
+        events.append(MissionEvent(EventKind.CORNER, f"wall ended: pivot about "
+                                   f"({p[0]:.3f}, {p[1]:.3f})"))
         self._start_turning(inp.t_s, -1.0, events, "wall ended", Event.WALL_ENDED)
 
     GOOD_FACE_M = 0.2
@@ -972,7 +981,7 @@ class SnamFsm:
     YAW_BLOCKED_RAD = math.radians(10.0)
 
     def _turn(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
-              dt: float, events: list[str]) -> None:
+              dt: float, events: list[MissionEvent]) -> None:
         th = self.th
         step = th.turn_rate_rad_s * dt
         self.turned_rad += step
@@ -1034,7 +1043,7 @@ class SnamFsm:
             if n > 1e-6:
                 self.acc_ff = (self.PIVOT_PUSH_N / self.cfg.vehicle.mass_kg) * d / n
 
-    def _recover(self, inp: FsmInput, pos: np.ndarray, events: list[str]) -> None:
+    def _recover(self, inp: FsmInput, pos: np.ndarray, events: list[MissionEvent]) -> None:
         cn_w, lam_w = self.good_cn_world, self.good_lam_world
         near = np.linalg.norm(pos - self.recover_target) < self.RECOVER_ARRIVED_M
         timeout = inp.t_s - self.recover_t > self.RECOVER_PHASE_S

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from snamd.config import SnamConfig, config_from_dict
-from snamd.core import Core, fsm_event, is_finite_setpoint
+from snamd.core import Core, is_finite_setpoint
 from snamd.frames import angle_diff, quat_from_thrust_axis_and_yaw, rot_body_to_world
 from snamd.mapping import ContactMapper
 from snamd.types import (
@@ -608,32 +608,20 @@ def test_thesis_profile_maps_with_blocks():
 
 
 # --------------------------------------------------------------------------- typed events
-@pytest.mark.parametrize(("text", "kind"), [
-    ("state IDLE -> EXPLORATION (mission start)", EventKind.STATE_CHANGE),
-    ("contact normal +X, move direction +Y", EventKind.CONTACT),
-    ("first contact at (0.512, -0.300)", EventKind.CONTACT),
-    ("contact normal +X -> +Y (concave corner)", EventKind.CORNER),
-    ("wall ended: pivot about (1.250, 0.750)", EventKind.CORNER),
-    ("recover attempt 2: contact lost", EventKind.RECOVER_ATTEMPT),
-    ("stuck: no progress; 3 recoveries did not help", EventKind.GIVE_UP),
-    ("giving up (no progress): back to (0.100, 0.200)", EventKind.GIVE_UP),
-    ("touched something on the way back: holding here", EventKind.RETURN_END),
-    ("back at the safe point", EventKind.RETURN_END),
-    ("safe point not reached in time: holding here", EventKind.RETURN_END),
-    ("loop closed after 6.42 m in contact", EventKind.LOOP_CLOSED),
-    ("something fsm.py says that has no kind yet", EventKind.NOTE),
-])
-def test_every_state_machine_event_line_gets_its_kind_and_keeps_its_text(text, kind):
-    e = fsm_event(text)
-    assert e.kind is kind and e == text and f"{e}" == text
-    assert fsm_event(e) is e                  # a MissionEvent from fsm.py passes as it is
+def test_every_state_machine_event_has_a_kind_and_only_the_kinds_say_what_it_is():
+    """fsm.py builds each event line with its kind (no text is matched to find it): a
+    scripted flight's events are all typed, none a NOTE."""
+    core, rows = run(snamd_cfg(), Script(slide=0.1), 5.0)
+    events = [e for _, _, o in rows for e in o.events]
+    assert events and all(isinstance(e, MissionEvent) for e in events)
+    assert EventKind.NOTE not in {e.kind for e in events}
 
 
 def test_recoveries_are_counted_from_the_kind_not_the_text():
-    events = [(1.0, fsm_event("recover attempt 1: contact lost")),
+    events = [(1.0, MissionEvent(EventKind.RECOVER_ATTEMPT, "recover attempt 1: contact lost")),
               (2.0, MissionEvent(EventKind.NOTE, "recover attempt 1: quoted, not one")),
-              (3.0, fsm_event("recover attempt 2: yaw blocked")),
-              (4.0, fsm_event("state RECOVER -> EXPLORATION (recovered)"))]
+              (3.0, MissionEvent(EventKind.RECOVER_ATTEMPT, "recover attempt 2: yaw blocked")),
+              (4.0, MissionEvent(EventKind.STATE_CHANGE, "state RECOVER -> EXPLORATION"))]
     assert recovery_count(events) == 2
 
 
