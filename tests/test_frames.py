@@ -469,3 +469,16 @@ def test_the_sim_autopilots_yaw_conversions_are_frames_bit_for_bit():
         assert fr.yaw_ned_to_enu(y).hex() == fr.wrap_2pi(math.pi / 2.0 - y).hex()
         assert yaw_ned_from_enu(y).hex() == \
             ((math.pi / 2.0 - y + math.pi) % (2.0 * math.pi) - math.pi).hex()
+
+
+def test_the_sim_autopilots_local_position_goes_through_enu_to_ned_bit_for_bit():
+    from types import SimpleNamespace
+
+    from sim_bridge.autopilot_px4like.telemetry import Telemetry
+
+    rng = np.random.default_rng(10)
+    vals = [0.0, -0.0, 1.35, -2.0] + [float(v) for v in rng.normal(0.0, 3.0, 30)]
+    for i in range(300):
+        x, y, h, g = (vals[(i * 5 + k * 11) % len(vals)] for k in range(4))
+        got = Telemetry.pos_ned(SimpleNamespace(ground_z_ned_m=g), (x, y), h)
+        assert repr(got) == repr((y, x, g - h))

@@ -25,6 +25,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from snamd.frames import (
+    enu_to_ned,
     quat_conjugate,
     quat_enu_flu_to_ned_frd,
     quat_rotate,
@@ -183,7 +184,9 @@ class Telemetry:
 
     # ------------------------------------------------------------------ the estimate
     def pos_ned(self, pos_xy_enu: Sequence[float], height_m: float) -> tuple[float, ...]:
-        return (float(pos_xy_enu[1]), float(pos_xy_enu[0]), self.ground_z_ned_m - height_m)
+        """PX4's local position: x/y from the core's ENU, z = ground_z - height (NED down)."""
+        p = enu_to_ned((float(pos_xy_enu[0]), float(pos_xy_enu[1]), float(height_m)))
+        return (float(p[0]), float(p[1]), float(p[2]) + self.ground_z_ned_m)
 
     def odom_ned(self) -> OdomNed:
         """(pos_ned, vel_ned, q_ned_frd, yaw_rate_enu) from the newest noisy sample, as
@@ -205,7 +208,8 @@ class Telemetry:
         else:
             pos_xy, vel_xy, q, rate = o.pos_enu_m, o.vel_enu_m_s, o.q_wb, o.yaw_rate_rad_s
         pos = self.pos_ned(pos_xy, self.cmd.height_m)
-        vel = (float(vel_xy[1]), float(vel_xy[0]), -self.cmd.vel_up_m_s)
+        v = enu_to_ned((float(vel_xy[0]), float(vel_xy[1]), float(self.cmd.vel_up_m_s)))
+        vel = (float(v[0]), float(v[1]), float(v[2]))
         if self.faults.nan_active(self.plant.t_s):
             pos, vel = (math.nan,) * 3, (math.nan,) * 3
         return pos, vel, quat_enu_flu_to_ned_frd_tuple(q), float(rate)
