@@ -14,10 +14,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .config import ControlConfig
-from .frames import angle_diff, body_to_world, world_to_body, wrap_2pi
-
-TWO_PI = 2.0 * math.pi
+from .config_schema import ControlConfig
+from .frames import TWO_PI, angle_diff, body_to_world, world_to_body, wrap_2pi
 
 _TAYLOR_ORDER = 18   # on ||X|| <= 1/2 the remainder is < 0.5^19 / 19! ~ 2e-23
 _CACHE_MAX = 16      # distinct step sizes kept; jittery dt just recomputes

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from .config import SnamConfig
+from .config_schema import SnamConfig
 from .filters import make_wrench_filter, make_yaw_rate_filter
 from .frames import rot_body_to_world, wrap_2pi, yaw_from_quat
 from .fsm import AXES, FsmInput, SnamFsm

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import FilterConfig
+from .config_schema import FilterConfig
 
 
 class _Filter:

@@ -81,7 +81,9 @@ The ``snamd`` profile keeps those states and adds:
   start (end reason ``nothing_found``). A Return that touches anything, arrives or runs
   out of its time bound ends the mission at once: no give-up flies on into the unknown;
 * loop closure: back within ``loop_tolerance_m`` of the first contact position after at
-  least ``loop_min_travel_m`` in contact -> Done (loop closed);
+  least ``loop_min_travel_m`` in contact, having been at least ``loop_min_extent_m`` from
+  it (2 m of pivots and recoveries round the first contact in an acute corner of a room
+  once closed a "loop" with no map) -> Done (loop closed);
 * explicit end reasons (loop closed, max time, stuck gave up, fault, stopped).
 
 Facts from the thesis lab's code that the thesis leaves out, and what is done with them:
@@ -110,7 +112,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import SnamConfig
+from .config_schema import SnamConfig
 from .control import ContactAdmittance, YawAdmittance, frontier_bound
 from .frames import angle_diff, rot_body_to_world, wrap_2pi
 from .fsm_table import Event, next_state
@@ -248,6 +250,7 @@ class SnamFsm:
         self._return_len_m = 0.0
         self._return_deadline_s = 0.0
         self.travel_m = 0.0
+        self.extent_m = 0.0     # farthest from the first contact, in contact
         self.last_xy: np.ndarray | None = None
 
     # ------------------------------------------------------------------ helpers
@@ -577,6 +580,9 @@ class SnamFsm:
         in_contact_state = self.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
         if self.last_xy is not None and in_contact_state:
             self.travel_m += float(np.linalg.norm(pos - self.last_xy))
+            if self.first_contact_xy is not None:
+                self.extent_m = max(self.extent_m,
+                                    float(np.linalg.norm(pos - self.first_contact_xy)))
         self._speed_m_s = 0.0 if self.last_xy is None or dt <= 0.0 else \
             float(np.linalg.norm(pos - self.last_xy)) / dt
         self.last_xy = pos.copy()
@@ -609,6 +615,7 @@ class SnamFsm:
         if (self.ms.loop_closure_enabled and self.first_contact_xy is not None
                 and self.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
                 and self.travel_m >= self.ms.loop_min_travel_m
+                and self.extent_m >= self.ms.loop_min_extent_m
                 and np.linalg.norm(pos - self.first_contact_xy) < self.ms.loop_tolerance_m):
             events.append(MissionEvent(EventKind.LOOP_CLOSED,
                                        f"loop closed after {self.travel_m:.2f} m in contact"))

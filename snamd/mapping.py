@@ -24,7 +24,8 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
-from .config import MappingConfig
+from .config_schema import MappingConfig
+from .frames import angle_diff
 from .vehicle import VehicleGeometry
 
 
@@ -459,7 +460,7 @@ class BlockMapper:
         self._recent.append(ang)
         n_keep = max(2, round(self.SETTLE_S * self.cfg.rate_hz))
         self._recent = self._recent[-n_keep:]
-        spread = max(abs(math.remainder(a - ang, math.tau)) for a in self._recent)
+        spread = max(abs(angle_diff(a, ang)) for a in self._recent)
         if len(self._recent) < n_keep or spread > math.radians(self.SETTLE_DEG):
             return np.zeros((0, 3))
         wall = pos[:2] + self.OFFSET_M * n_w
@@ -467,8 +468,8 @@ class BlockMapper:
         if self._face is None:
             self._face = (n_w, u_w)
         else:
-            dev = math.degrees(abs(math.remainder(
-                ang - math.atan2(self._face[0][1], self._face[0][0]), math.tau)))
+            dev = math.degrees(abs(angle_diff(
+                ang, math.atan2(self._face[0][1], self._face[0][0]))))
             if dev > self.CORNER_DEG:
                 out += self._corner(n_w, u_w, wall, pos[2])
             elif dev > self.FACE_DEG:

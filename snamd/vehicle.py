@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from .config import VehicleConfig
+from .config_schema import VehicleConfig
 
 
 def unit(angle_rad: float) -> np.ndarray:

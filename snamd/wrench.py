@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from .config import VehicleConfig, WrenchConfig
+from .config_schema import VehicleConfig, WrenchConfig
 from .frames import rot_body_to_world, thrust_axis_world, yaw_from_quat
 from .types import ArmAngles, Odometry
 from .vehicle import VehicleGeometry
@@ -210,7 +210,7 @@ class WrenchEstimator:
         kf.x = np.zeros(2)
         kf.F = np.eye(2)
         kf.H = np.eye(2)
-        kf.P = np.eye(2) * 1.0
+        kf.P = np.eye(2)
         self.kf = kf
         self._kf1 = KalmanFilter(dim_x=2, dim_z=1)     # for the one-guard moment update
         self._t: float | None = None

@@ -61,7 +61,7 @@ from .codec import (
     encode_step,
 )
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("snamd.recorder")   # the name log.txt has always shown
 
 _MIN_MAX_BYTES = 64 * 1024
 _QUEUE_SIZE = 4096                      # ~80 s of 50 Hz ticks behind a stalled disk
