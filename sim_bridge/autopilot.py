@@ -29,52 +29,10 @@ import math
 
 import numpy as np
 
-from snamd.frames import TWO_PI, wrap_2pi, wrap_pi_modulo
+from snamd.frames import TWO_PI, px4_bodyz_to_attitude, wrap_2pi, wrap_pi_modulo
 
 from .physics import TrueState
 from .sim_config import AutopilotConfig
-
-
-def _rotmat_to_quat(r: list[list[float]]) -> tuple[float, float, float, float]:
-    """Rotation matrix (rows) -> unit quaternion (w, x, y, z), w >= 0."""
-    m00, m01, m02 = r[0]
-    m10, m11, m12 = r[1]
-    m20, m21, m22 = r[2]
-    tr = m00 + m11 + m22
-    if tr > 0.0:
-        s = math.sqrt(tr + 1.0) * 2.0
-        w, x, y, z = 0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s
-    elif m00 > m11 and m00 > m22:
-        s = math.sqrt(1.0 + m00 - m11 - m22) * 2.0
-        w, x, y, z = (m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s
-    elif m11 > m22:
-        s = math.sqrt(1.0 + m11 - m00 - m22) * 2.0
-        w, x, y, z = (m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s
-    else:
-        s = math.sqrt(1.0 + m22 - m00 - m11) * 2.0
-        w, x, y, z = (m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if w < 0.0:
-        n = -n
-    return (w / n, x / n, y / n, z / n)
-
-
-def _quat_from_thrust_axis_and_yaw(axis: tuple[float, float, float],
-                                   yaw_rad: float) -> tuple[float, float, float, float]:
-    """Private twin of ``snamd.frames.quat_from_thrust_axis_and_yaw`` (PX4's
-    ``bodyzToAttitude``): body z along ``axis``, body x in the vertical plane of heading
-    ``yaw_rad`` (so the ZYX yaw of the result is exactly ``yaw_rad``)."""
-    zx, zy, zz = axis
-    n = math.sqrt(zx * zx + zy * zy + zz * zz)
-    zx, zy, zz = zx / n, zy / n, zz / n
-    yc = (-math.sin(yaw_rad), math.cos(yaw_rad), 0.0)
-    # x = yc x z
-    xx, xy, xz = yc[1] * zz - yc[2] * zy, yc[2] * zx - yc[0] * zz, yc[0] * zy - yc[1] * zx
-    nx = math.sqrt(xx * xx + xy * xy + xz * xz)
-    xx, xy, xz = xx / nx, xy / nx, xz / nx
-    # y = z x x
-    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
-    return _rotmat_to_quat([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
 
 
 def attitude_quaternion(force_world_n, yaw_rad: float, mass_kg: float,
@@ -83,7 +41,7 @@ def attitude_quaternion(force_world_n, yaw_rad: float, mass_kg: float,
     produces the horizontal force ``force_world_n`` while holding height, at heading
     ``yaw_rad``."""
     fx, fy = float(force_world_n[0]), float(force_world_n[1])
-    return _quat_from_thrust_axis_and_yaw((fx, fy, mass_kg * g), yaw_rad)
+    return px4_bodyz_to_attitude((fx, fy, mass_kg * g), yaw_rad)
 
 
 class EmulatedAutopilot:

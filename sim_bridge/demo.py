@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import ctypes
 import datetime as _dt
 import json
 import os
@@ -46,6 +45,7 @@ from snamd.mission_log import preload_plot, write_metrics, write_plot
 from snamd.stop_signals import StopSignals
 from snamd.types import EndReason
 
+from .child_process import term_with_parent
 from .metrics import compute_mission_metrics
 from .worlds import load_world
 
@@ -110,20 +110,6 @@ def _read_trajectory(path: Path) -> SimpleNamespace:
     return SimpleNamespace(t=t, xy=xy, state=st)
 
 
-_PR_SET_PDEATHSIG = 1     # linux/prctl.h
-try:      # resolved here, not in the forked child (dlopen after a fork can deadlock)
-    _prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform == "linux" else None
-except (OSError, AttributeError):  # pragma: no cover - a libc without prctl
-    _prctl = None
-
-
-def _term_with_parent() -> None:
-    """In the forked child, before exec: SIGTERM when the parent dies (Linux; elsewhere
-    a no-op). Runs between fork and exec, so it only calls prctl."""
-    if _prctl is not None:
-        _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
-
-
 class DemoRun:
     """The two processes of a demo mission; tests drive faults through :meth:`control`."""
 
@@ -179,10 +165,10 @@ class DemoRun:
         # had the autopilot got the SIGINT too, the daemon's Hold would go unanswered
         self.ap = subprocess.Popen(self.ap_cmd, stdout=self._ap_log, stderr=subprocess.STDOUT,
                                    env=self.env, process_group=0,
-                                   preexec_fn=_term_with_parent)
+                                   preexec_fn=term_with_parent)
         self.dm = subprocess.Popen(self.d_cmd, stdout=subprocess.PIPE,
                                    stderr=subprocess.STDOUT, env=self.env, process_group=0,
-                                   preexec_fn=_term_with_parent)
+                                   preexec_fn=term_with_parent)
         self._relay = threading.Thread(
             target=_relay, args=(self.dm.stdout, None if self.quiet else sys.stdout, "  ",
                                  self.lines), daemon=True)

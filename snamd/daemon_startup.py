@@ -45,6 +45,9 @@ def hold_here_setpoint(link: MavlinkLink) -> Setpoint | None:
     return Setpoint(o.pos_enu_m, wrap_2pi(yaw_from_quat(o.q_wb)))
 
 
+ARM_READY_TIMEOUT_S = 30.0     # PX4 1.15 SIH: "Ready for takeoff!" 36 s after launch
+
+
 async def sim_start(dm: Daemon) -> MissionStart | None:
     """Simulation: arm, take off, hover still (arm calibration), enter OFFBOARD."""
     d = dm.d
@@ -63,7 +66,12 @@ async def sim_start(dm: Daemon) -> MissionStart | None:
     log.info("sim mode: arming and taking off to %.2f m", d.takeoff_alt_m)
     dm.notifier.status("taking off")
     dm.phase = "taking off"
-    await link.arm()
+    # PX4 may take tens of seconds to be ready after a cold start: that wait ends on a stop
+    # (a polled wait, cancel-safe); the arm command itself is MAVSDK's (see unless_stopped)
+    await dm.unless_stopped(link.wait_ready(ARM_READY_TIMEOUT_S))
+    if dm.stop_reason:
+        return None
+    await link.arm(ready_timeout_s=0.0)
     dm.armed_by_us = True      # from here on a stop leaves the vehicle in Hold
     if dm.stop_reason:
         return None

@@ -299,6 +299,13 @@ def yaw_from_quat(q_wb: ArrayLike) -> float:
     return wrap_2pi(math.atan2(-r01, r11))
 
 
+def yaw_pi_from_quat(q_wb: ArrayLike) -> float:
+    """ZYX Euler yaw in [-pi, pi] (MAVLink ATTITUDE's convention; :func:`yaw_from_quat` is
+    the same angle in [0, 2 pi) and safe at pitch +-90 deg)."""
+    w, x, y, z = (float(c) for c in q_wb)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
 def thrust_axis_world(q_wb: ArrayLike) -> np.ndarray:
     """Body z axis in the world frame, R(q) e3 (the direction of the rotors' thrust)."""
     if isinstance(q_wb, tuple) and len(q_wb) == 4:      # the per-tick hot path: no arrays
@@ -335,6 +342,51 @@ def quat_from_thrust_axis_and_yaw(axis_world3: ArrayLike, yaw_rad: float) -> np.
     b1 = b1 / np.linalg.norm(b1)
     b2 = np.cross(b3, b1)
     return rotmat_to_quat(np.column_stack([b1, b2, b3]))
+
+
+def rotmat_to_quat_tuple(r: list[list[float]]) -> tuple[float, float, float, float]:
+    """Rotation matrix (rows) -> unit quaternion (w, x, y, z), w >= 0, in plain floats: the
+    emulated autopilot's own rounding (scalar Shepperd with the trace test first), on which
+    every lock-step map depends; :func:`rotmat_to_quat` is the numpy one."""
+    m00, m01, m02 = r[0]
+    m10, m11, m12 = r[1]
+    m20, m21, m22 = r[2]
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        s = math.sqrt(tr + 1.0) * 2.0
+        w, x, y, z = 0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s
+    elif m00 > m11 and m00 > m22:
+        s = math.sqrt(1.0 + m00 - m11 - m22) * 2.0
+        w, x, y, z = (m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s
+    elif m11 > m22:
+        s = math.sqrt(1.0 + m11 - m00 - m22) * 2.0
+        w, x, y, z = (m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s
+    else:
+        s = math.sqrt(1.0 + m22 - m00 - m11) * 2.0
+        w, x, y, z = (m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    return (w / n, x / n, y / n, z / n)
+
+
+def px4_bodyz_to_attitude(axis: tuple[float, float, float],
+                          yaw_rad: float) -> tuple[float, float, float, float]:
+    """PX4's ``bodyzToAttitude`` (the emulated autopilot's attitude): body z along
+    ``axis``, body x = (heading's y axis) x z, so the ZYX yaw of the result is exactly
+    ``yaw_rad``. :func:`quat_from_thrust_axis_and_yaw` builds body x in the heading's
+    vertical plane instead; the two agree to rounding for a thrust axis near vertical."""
+    zx, zy, zz = axis
+    n = math.sqrt(zx * zx + zy * zy + zz * zz)
+    zx, zy, zz = zx / n, zy / n, zz / n
+    yc = (-math.sin(yaw_rad), math.cos(yaw_rad), 0.0)
+    # x = yc x z
+    xx, xy, xz = yc[1] * zz - yc[2] * zy, yc[2] * zx - yc[0] * zz, yc[0] * zy - yc[1] * zx
+    nx = math.sqrt(xx * xx + xy * xy + xz * xz)
+    xx, xy, xz = xx / nx, xy / nx, xz / nx
+    # y = z x x
+    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
+    return rotmat_to_quat_tuple([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
 
 
 def roll_pitch_from_quat(q: ArrayLike) -> tuple[float, float]:

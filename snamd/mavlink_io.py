@@ -510,7 +510,7 @@ class MavlinkLink:
         "Ready for takeoff!" 1-2 s after denying a cold-start arming)."""
         if self.ground_z_ned_m is None:
             self.take_ground_z()
-        await self._wait_ready(ready_timeout_s)
+        await self.wait_ready(ready_timeout_s)
         from mavsdk.plugins.action import ActionError, ActionResult
         retry = (ActionResult.COMMAND_DENIED, ActionResult.BUSY)
         for attempt in range(1, attempts + 1):
@@ -530,9 +530,10 @@ class MavlinkLink:
                 raise LinkError(f"arming refused: {e}") from None
             await asyncio.sleep(retry_s)
 
-    async def _wait_ready(self, timeout_s: float, poll_s: float = 0.05) -> bool:
+    async def wait_ready(self, timeout_s: float, poll_s: float = 0.05) -> bool:
         """Wait until PX4 is ready to arm (True) or ``timeout_s`` passed (False); says what
-        it waits for when it starts waiting, when that changes and every 5 s."""
+        it waits for when it starts waiting, when that changes and every 5 s. A polled wait:
+        cancelling it is clean (the daemon races it against a stop)."""
         t0 = time.monotonic()
         said, said_at = None, -math.inf
         while True:

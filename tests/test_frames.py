@@ -482,3 +482,24 @@ def test_the_sim_autopilots_local_position_goes_through_enu_to_ned_bit_for_bit()
         x, y, h, g = (vals[(i * 5 + k * 11) % len(vals)] for k in range(4))
         got = Telemetry.pos_ned(SimpleNamespace(ground_z_ned_m=g), (x, y), h)
         assert repr(got) == repr((y, x, g - h))
+
+
+def test_px4_bodyz_to_attitude_points_body_z_along_the_axis_at_the_heading():
+    """PX4's bodyzToAttitude (the emulated autopilot's): body z is the thrust axis and the
+    ZYX yaw is the heading asked for, to rounding; near vertical it is the same attitude as
+    quat_from_thrust_axis_and_yaw."""
+    for axis, yaw in [((0.3, -0.2, 11.7), 0.4), ((-1.0, 2.0, 9.0), -2.5), ((0, 0, 1), 3.0)]:
+        q = np.array(fr.px4_bodyz_to_attitude(axis, yaw))
+        assert q[0] >= 0 and np.linalg.norm(q) == pytest.approx(1.0)
+        b3 = np.asarray(axis, float) / np.linalg.norm(axis)
+        assert fr.thrust_axis_world(q) == pytest.approx(b3, abs=1e-12)
+        assert fr.yaw_pi_from_quat(q) == pytest.approx(fr.wrap_pi(yaw), abs=1e-12)
+    q_ours = fr.quat_from_thrust_axis_and_yaw((0.0, 0.0, 1.0), 0.7)
+    assert np.array(fr.px4_bodyz_to_attitude((0.0, 0.0, 1.0), 0.7)) == pytest.approx(q_ours)
+
+
+def test_yaw_pi_from_quat_is_yaw_from_quat_in_minus_pi_pi():
+    for yaw in np.linspace(-3.1, 3.1, 13):
+        q = fr.quat_from_yaw(float(yaw))
+        assert fr.yaw_pi_from_quat(q) == pytest.approx(float(yaw), abs=1e-12)
+        assert fr.wrap_2pi(fr.yaw_pi_from_quat(q)) == pytest.approx(fr.yaw_from_quat(q), abs=1e-12)

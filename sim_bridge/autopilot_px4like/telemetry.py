@@ -31,6 +31,7 @@ from snamd.frames import (
     quat_rotate,
     roll_pitch_from_quat,
     wrap_pi_modulo,
+    yaw_pi_from_quat,
 )
 from snamd.types import Odometry
 
@@ -59,8 +60,7 @@ def euler_zyx(q: Sequence[float]) -> tuple[float, float, float]:
     """(roll, pitch, yaw) of a unit quaternion, yaw in [-pi, pi] (ATTITUDE's convention)."""
     w, x, y, z = (float(c) for c in q)
     roll, pitch = roll_pitch_from_quat((w, x, y, z))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
+    return roll, pitch, yaw_pi_from_quat((w, x, y, z))
 
 
 def yaw_ned_from_enu(yaw_enu_rad: float) -> float:

@@ -24,20 +24,20 @@ physics with a simulated GPS: no external simulator, no walls. HIL runs with air
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import fcntl
 import os
 import re
 import shutil
 import signal
 import subprocess
-import sys
 import tempfile
 import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from ..child_process import term_with_parent
 
 DEFAULT_BUILD = Path.home() / ".cache" / "snamd" / "px4" / "build" / "px4_sitl_default"
 INSTANCES = range(1, 10)
@@ -84,19 +84,6 @@ def params_script(params: Mapping[str, float | int]) -> str:
         v = str(int(value)) if isinstance(value, int) else repr(float(value))
         lines.append(f"param set {name} {v}")
     return "\n".join(lines) + "\n"
-
-
-_PR_SET_PDEATHSIG = 1     # linux/prctl.h
-try:
-    _prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform == "linux" else None
-except (OSError, AttributeError):  # pragma: no cover - a libc without prctl
-    _prctl = None
-
-
-def _child_setup() -> None:
-    """Between fork and exec: SIGTERM when the parent dies (PX4 must never be orphaned)."""
-    if _prctl is not None:
-        _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
 def _px4_instance_busy(n: int) -> bool:
@@ -204,7 +191,7 @@ class Px4Sitl:
             self.proc = subprocess.Popen(
                 [str(bin_px4), "-d", "-i", str(self.instance), "-w", str(rootfs), str(etc)],
                 cwd=self.workdir, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_child_setup)
+                stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=term_with_parent)
         except BaseException:
             self._release()
             raise
