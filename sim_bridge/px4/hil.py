@@ -29,6 +29,8 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from snamd.frames import yaw_pi_from_quat
+
 G_M_S2 = 9.80665
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0   # PX4 SITL's home
 # Earth's field there (WMM, about): 0.48 gauss, declination 3 deg, inclination 63.5 deg
@@ -116,7 +118,7 @@ def step(model: QuadModel, s: QuadState, u_cmd: np.ndarray, dt: float,
     q = q + 0.5 * dt * (omega @ q)
     q = q / np.linalg.norm(q)
     if on_ground:                       # level on the ground, heading kept
-        yaw = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+        yaw = yaw_pi_from_quat(q)     # the heading in the NED frame, ZYX
         q = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
     return QuadState(pos, vel, q, w, u, acc, s.t_s + dt)
 

@@ -1,7 +1,7 @@
 """Fault 3: I2C garbage from the BNO055s (the Pi's clock-stretching bug) never reaches the
 core as angles, and a dead arm IMU is one warning in the daemon's log.
 
-Integration level: :class:`snamd.imu_arms.Bno055ArmSource` on the register-level fake bus
+Integration level: :class:`snamd.bno055.Bno055ArmSource` on the register-level fake bus
 (tests/fakes/i2c.py, on a fake clock), read through the daemon's own ``Daemon.arms`` (the
 code that turns the source's events into log lines and hands the angles to the core).
 test_imu_arms.py covers single corrupted reads; here the bus is corrupted for long
