@@ -334,7 +334,7 @@ class SnamFsm:
         # past the end under the leading guard only on a curve: there the trailing guard's
         # force through its centre is the local normal; at a corner the trailing guard's
         # moment twists the vehicle and the force turns with the twist, not with the wall
-        curve = self._cn_rate_rad_s < -self.CURVE_RATE_RAD_S
+        curve = self._on_curve()
         if settled and f_n >= self.th.f_release_n and (curve or not self._past_end):
             meas = -f
             if self._speed_m_s > self.SLIDING_M_S:
@@ -376,6 +376,11 @@ class SnamFsm:
 
     TOUCH_S = 0.1
     AHEAD_S = 0.1
+    def _on_curve(self) -> bool:
+        """Continuous mode: the held normal has been turning clockwise faster than
+        ``CURVE_RATE_RAD_S`` (a convex curve, not a corner)."""
+        return self._cn_rate_rad_s < -self.CURVE_RATE_RAD_S
+
     CONFORMED_DEG = 5.0
     RENAME_DEG = 50.0          # C_n's axis name changes only this far from its axis
     CURVE_RATE_RAD_S = 0.05    # a held normal turning clockwise faster than this: a curve
@@ -906,7 +911,7 @@ class SnamFsm:
             rot_h = rot_body_to_world(self._yaw_target)
             self._path_frame = (rot_h @ self.lam_b, rot_h @ self.cn_b)
         lam_w, cn_w = self._path_frame
-        if self.continuous and self._past_end:
+        if self.continuous and self._past_end and not self._on_curve():
             pass    # hold the yaw as it is: the trailing guard's twist is not the wall's angle
         elif self.continuous:
             # square the body to the held C_n: turn by the angle from its axis to it
