@@ -911,9 +911,7 @@ class SnamFsm:
             rot_h = rot_body_to_world(self._yaw_target)
             self._path_frame = (rot_h @ self.lam_b, rot_h @ self.cn_b)
         lam_w, cn_w = self._path_frame
-        if self.continuous and self._past_end and not self._on_curve():
-            pass    # hold the yaw as it is: the trailing guard's twist is not the wall's angle
-        elif self.continuous:
+        if self.continuous:
             # square the body to the held C_n: turn by the angle from its axis to it
             ax = AXES[self.cn]
             delta = math.atan2(ax[0] * self.cn_b[1] - ax[1] * self.cn_b[0],
