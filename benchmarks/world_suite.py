@@ -254,7 +254,8 @@ def document(rows: list[dict[str, Any]], command: str, note: str) -> str:
         f"code {git_version()}; {_versions()}; {_machine()}.",
         note,
         "",
-        f"Success: loop closed, outline coverage >= {100 * SUCCESS_COVERAGE:g} %, precision "
+        f"Success: loop closed, coverage of the reachable outline (what a guard can touch "
+        f"at all, sim_bridge/reachability.py) >= {100 * SUCCESS_COVERAGE:g} %, precision "
         f"(<= 5 cm) >= {100 * SUCCESS_PRECISION:g} %, mean error <= "
         f"{1000 * SUCCESS_MEAN_ERROR_M:g} mm. Ended away: final position more than "
         f"{AWAY_M:g} m from every true surface. Coverage, precision and error are means over "
