@@ -40,6 +40,7 @@ import numpy as np
 import yaml
 
 from snamd.config import read_config_mapping
+from snamd.config_schema import MissionConfig
 from snamd.daemon_config import load_daemon_config
 from snamd.map_writer import read_ply_points
 from snamd.mission_log import preload_plot, write_metrics, write_plot
@@ -49,6 +50,7 @@ from snamd.types import EndReason
 
 from .child_process import term_with_parent
 from .explore_setup import MARGIN_M as EXPLORE_MARGIN_M
+from .explore_setup import MAX_TIME_S as EXPLORE_MAX_TIME_S
 from .explore_setup import world_extent_m
 from .metrics import compute_mission_metrics
 from .worlds import World, load_world
@@ -83,6 +85,7 @@ def demo_daemon_config(user: dict[str, Any] | None, *, mav_port: int, arm_port: 
             ex["bounds_min_enu_m"] = [float(v) for v in lo - EXPLORE_MARGIN_M]
             ex["bounds_max_enu_m"] = [float(v) for v in hi + EXPLORE_MARGIN_M]
         m["explore"] = ex
+        m.setdefault("max_time_s", EXPLORE_MAX_TIME_S)
         data["mission"] = m
         dd = dict(data.get("daemon") or {})
         if "geofence_min_enu_m" not in dd and "geofence_max_enu_m" not in dd:
@@ -167,6 +170,8 @@ class DemoRun:
             dcfg["daemon"].update(daemon_overrides)
         if live_port is not None:   # snamd demo --live: the daemon's Foxglove view
             dcfg["live"] = {**(dcfg.get("live") or {}), "enabled": True, "port": live_port}
+        self.mission_time_s = float((dcfg.get("mission") or {}).get(
+            "max_time_s", MissionConfig().max_time_s))
         self.cfg_path = self.out / "daemon.yaml"
         self.cfg_path.write_text(yaml.safe_dump(dcfg, sort_keys=False))
         self.env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
@@ -221,8 +226,7 @@ class DemoRun:
         daemon, which ends the mission as on the drone (Hold, files, exit 0)."""
         assert self.dm is not None and self.ap is not None
         if timeout_s is None:
-            mission_s = self.max_time_s if self.max_time_s is not None else 600.0
-            timeout_s = mission_s / self.speed + 120.0
+            timeout_s = self.mission_time_s / self.speed + 120.0
         t_end = time.monotonic() + timeout_s
         forwarded = False
         self.ap_exit: int | None = None

@@ -14,11 +14,13 @@ import dataclasses
 
 import numpy as np
 
-from snamd.config_schema import ExploreConfig, SnamConfig
+from snamd.config_schema import ExploreConfig, MissionConfig, SnamConfig
 
 from .worlds import Circle, Polygon, Wall, World
 
 MARGIN_M = 0.8     # beyond the farthest thing: room for the vehicle (0.27 m) to pass round it
+MAX_TIME_S = 1200.0   # an explore mission's time bound where the config keeps the default
+                      # (600 s, one obstacle's): a 6 x 5 m room with 4 obstacles takes ~10 min
 
 
 def world_extent_m(world: World) -> tuple[np.ndarray, np.ndarray]:
@@ -36,14 +38,17 @@ def world_extent_m(world: World) -> tuple[np.ndarray, np.ndarray]:
 
 
 def with_explore(cfg: SnamConfig, world: World, margin_m: float = MARGIN_M) -> SnamConfig:
-    """``cfg`` with ``mission.kind: explore``, and the world's bounds where the config kept
-    the default bounds."""
+    """``cfg`` with ``mission.kind: explore``, the world's bounds where the config kept
+    the default bounds, and ``MAX_TIME_S`` where it kept the default time bound."""
     ex = cfg.mission.explore
+    max_time_s = cfg.mission.max_time_s
+    if max_time_s == MissionConfig().max_time_s:
+        max_time_s = MAX_TIME_S
     default = ExploreConfig()
     if (ex.bounds_min_enu_m, ex.bounds_max_enu_m) == (default.bounds_min_enu_m,
                                                       default.bounds_max_enu_m):
         lo, hi = world_extent_m(world)
         ex = dataclasses.replace(ex, bounds_min_enu_m=tuple(float(v) for v in lo - margin_m),
                                  bounds_max_enu_m=tuple(float(v) for v in hi + margin_m))
-    return dataclasses.replace(cfg, mission=dataclasses.replace(cfg.mission, kind="explore",
-                                                                explore=ex))
+    return dataclasses.replace(cfg, mission=dataclasses.replace(
+        cfg.mission, kind="explore", explore=ex, max_time_s=max_time_s))

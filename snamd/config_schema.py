@@ -166,7 +166,12 @@ class ExploreConfig:
                              "from mapped points")
     plan_cell_m: float = num(0.1, 0.02, 1.0, "the planning grid's cell")
     speed_m_s: float = num(0.25, 0.02, 2.0, "transit and lane speed")
-    circle_max_time_s: float = num(240.0, 10.0, 86400.0, "one obstacle's circumnavigation")
+    circle_max_time_s: float = num(240.0, 10.0, 86400.0, "one circumnavigation, at least: "
+                                   "large bounds get 1.2 x their perimeter at the traverse "
+                                   "speed (the room's walls may be the first thing circled)")
+    circle_overlap_m: float = num(0.5, 0.0, 5.0, "each circle's mission.loop_overlap_m: "
+                                  "past its loop closure by this much, so the arc where it "
+                                  "first touched (turning, not yet mapping) is mapped too")
     home_tolerance_m: float = num(0.1, 0.01, 2.0, "back at the start within this")
     normal_mode: str = choice("continuous", ("axis", "continuous"),
                               "the contact normal of the explore mission's circles (and its "
@@ -190,6 +195,9 @@ class MissionConfig:
     loop_min_travel_m: float = num(2.0, 0.1, 1000.0)
     loop_min_extent_m: float = num(0.5, 0.0, 1000.0, "loop closure also needs the vehicle to "
                                    "have been this far from the first contact")
+    loop_overlap_m: float = num(0.0, 0.0, 5.0, "once the loop closes, go on in contact this "
+                                "much further before ending, so the stretch between the first "
+                                "touch and the first mapped point is mapped too")
     max_time_s: float = num(600.0, 1.0, 86400.0)
     give_up_action: str = choice("return", ("return", "hold"),
                                  "after a give-up: fly back to the last contact point (standing "

@@ -112,6 +112,8 @@ def explore_document() -> str:
     return "\n".join(lines) + "\n"
 
 
+_IN_CONTACT = (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
+
 _PHASE_STATE = {Phase.SEEK: State.EXPLORATION, Phase.FENCE: State.EXPLORATION,
                 Phase.SWEEP: State.EXPLORATION, Phase.HOME: State.RETURN,
                 Phase.DONE: State.DONE}
@@ -134,6 +136,7 @@ class ExploreMission:
     HOME_MARGIN = 1.5            # the time bound leaves this x the straight flight home
     HOME_MARGIN_S = 15.0
     MAX_CIRCLES = 20             # circumnavigations per mission (a safety bound)
+    RETRY_REACH_M = 0.3          # a retry flies this far past where the wall was touched
     PATH_SAMPLE_M = 0.05         # the circle's own path, recorded this finely
 
     def __init__(self, cfg: SnamConfig):
@@ -148,7 +151,8 @@ class ExploreMission:
                              self.ex.plan_cell_m, self.half_width_m,
                              self.radius_m + self.ex.clearance_m)
         self._circle_cfg = dataclasses.replace(
-            cfg, mission=dataclasses.replace(cfg.mission, max_time_s=self.ex.circle_max_time_s,
+            cfg, mission=dataclasses.replace(cfg.mission, max_time_s=self._circle_time_s(),
+                                             loop_overlap_m=self.ex.circle_overlap_m,
                                              kind="circumnavigate"))
         self.phase: Phase | None = None
         self.resume_phase = Phase.SEEK
@@ -171,8 +175,16 @@ class ExploreMission:
         self.goal_kind = ""
         self._dwell_s = 0.0
         self._retouch_streak = 0
+        self._home_touches = 0
         self._run_end: np.ndarray | None = None
         self._dropped: list[np.ndarray] = []        # lane pieces no path reaches
+        self._closed_pts = np.zeros((0, 2))         # the points of every loop closed
+        self._circle_touching: list[bool] = []      # each path sample: in contact?
+        self._self_loop_k: int | None = None        # where the path closed on itself
+        self._circle_is_retry = False               # this circle retries one that gave up
+        self._circle_start_n = 0                    # map_pts when this circle began
+        self._on_closed_m = 0.0                     # its path along a closed loop's points
+        self._on_closed_xy: np.ndarray | None = None
         self.sp_xy = np.zeros(2)
         self.yaw_sp = 0.0
         self.vel_ff = np.zeros(2)
@@ -187,6 +199,20 @@ class ExploreMission:
         self._lane_margin_m = max(self.ex.wall_margin_m, self.radius_m + self.ex.clearance_m
                                   - self.half_width_m + self.ex.plan_cell_m)
         self._inner_hi = hi - self.radius_m - self.ex.wall_margin_m
+
+    CIRCLE_TIME_PER_BOUNDS = 1.2   # a circle's bound: at least this x the bounds' perimeter
+                                   # at the traverse speed (a room's walls, seen from inside)
+
+    def _circle_time_s(self) -> float:
+        """One circle's time bound: ``circle_max_time_s``, or more where the bounds are
+        large, since the first thing touched may be the room's boundary, and a room's walls
+        cut short by the bound are circled again from the start (an 8 x 6 m room's 28 m
+        took 215 s of the default 240 s bound)."""
+        size = np.asarray(self.ex.bounds_max_enu_m, float) - np.asarray(
+            self.ex.bounds_min_enu_m, float)
+        walls_s = self.CIRCLE_TIME_PER_BOUNDS * 2.0 * float(size.sum()) \
+            / self.cfg.control.traverse_speed_m_s
+        return max(self.ex.circle_max_time_s, walls_s)
 
     # ------------------------------------------------------------------ interface
     @property
@@ -277,26 +303,40 @@ class ExploreMission:
         self._plan_seek(pos)
 
     # ------------------------------------------------------------------ travel
-    def _touched(self, inp: FsmInput, pos: np.ndarray, events: list[MissionEvent]) -> bool:
-        """A contact: start a circle round it (True), or, when it is something mapped,
-        back off and plan again (False, the path replaced)."""
+    def _contact(self, inp: FsmInput, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """A contact (the force past f_0; none while backing off): where it is (world) and
+        the unit push away from it."""
         f = np.asarray(inp.f_body_n, float)
         if self.goal_kind == "backoff" or contact_normal_from_force(f, self.th.f_contact_n) \
                 is None:
-            return False
+            return None
         f_w = rot_body_to_world(inp.yaw_rad) @ f
-        push = f_w / max(float(np.linalg.norm(f_w)), 1e-9)   # away from what was touched
-        touch_xy = pos - self.half_width_m * push
-        near = self.map_pts.size and float(np.min(np.linalg.norm(self.map_pts - touch_xy,
-                                                                 axis=1))) < self.RETOUCH_M
-        if near or self.circles >= self.MAX_CIRCLES:
+        push = f_w / max(float(np.linalg.norm(f_w)), 1e-9)
+        return pos - self.half_width_m * push, push
+
+    def _is_mapped(self, xy: np.ndarray) -> bool:
+        return bool(self.map_pts.size) and float(np.min(np.linalg.norm(
+            self.map_pts - xy, axis=1))) < self.RETOUCH_M
+
+    def _back_off(self, pos: np.ndarray, touch_xy: np.ndarray, push: np.ndarray) -> None:
+        """Off what was touched along the push, without turning; the plan's obstacle."""
+        self.grid.mark_points(touch_xy[None, :])
+        self._set_path([pos, pos + self.BACKOFF_M * push], "backoff")
+
+    def _touched(self, inp: FsmInput, pos: np.ndarray, events: list[MissionEvent]) -> bool:
+        """A contact: start a circle round it (True), or, when it is something mapped,
+        back off and plan again (False, the path replaced)."""
+        contact = self._contact(inp, pos)
+        if contact is None:
+            return False
+        touch_xy, push = contact
+        retry = self.goal_kind == "retry"
+        if (self._is_mapped(touch_xy) and not retry) or self.circles >= self.MAX_CIRCLES:
             self.retouches += 1
             events.append(MissionEvent(EventKind.EXPLORE, f"explore: touched mapped ground "
                                        f"again at ({touch_xy[0]:.2f}, {touch_xy[1]:.2f}); "
                                        "backing off"))
-            self.grid.mark_points(touch_xy[None, :])
-            back = pos + self.BACKOFF_M * push
-            self._set_path([pos, back], "backoff")
+            self._back_off(pos, touch_xy, push)
             self._retouch_streak += 1
             if self._retouch_streak >= self.RETOUCH_STREAK_MAX:
                 self._give_up_phase(pos, events)
@@ -307,7 +347,12 @@ class ExploreMission:
                                    f"({touch_xy[0]:.2f}, {touch_xy[1]:.2f}); circling it"))
         self._go(Step.TOUCHED, events)
         self.sub = SnamFsm(self._circle_cfg)
+        self._circle_is_retry = retry
         self._circle_path = [pos.copy()]
+        self._circle_touching = [False]
+        self._self_loop_k = None
+        self._circle_start_n = len(self.map_pts)
+        self._on_closed_m, self._on_closed_xy = 0.0, None
         return True
 
     def _travel(self, inp: FsmInput, pos: np.ndarray, events: list[MissionEvent]) -> None:
@@ -317,7 +362,7 @@ class ExploreMission:
         if self._follow(inp, pos):
             return
         # the path is flown: what next
-        if self.goal_kind == "backoff" or self.goal_kind == "to_run":
+        if self.goal_kind in ("backoff", "to_run", "retry"):
             if self.goal_kind == "to_run" and self._run_end is not None:
                 self._retouch_streak = 0
                 self._set_path([pos, self._run_end], "run")
@@ -325,8 +370,7 @@ class ExploreMission:
             self._replan(pos, events)
             return
         if self.phase == Phase.SEEK:
-            self._go(Step.BOUNDS_REACHED, events)
-            self.area_poly = self._bounds_poly()
+            self._bounds_are_walls(events)
             self._plan_fence(pos)
         elif self.phase == Phase.FENCE:
             self._go(Step.FENCE_DONE, events)
@@ -343,8 +387,7 @@ class ExploreMission:
         events.append(MissionEvent(EventKind.EXPLORE, f"explore: {self.RETOUCH_STREAK_MAX} "
                                    f"retouches in a row; leaving the {self.phase.value}"))
         if self.phase == Phase.SEEK:       # the back-off first, then the next phase's plan
-            self._go(Step.BOUNDS_REACHED, events)
-            self.area_poly = self._bounds_poly()
+            self._bounds_are_walls(events)
         elif self.phase == Phase.FENCE:
             self._go(Step.FENCE_DONE, events)
         elif self.phase == Phase.SWEEP:
@@ -364,6 +407,7 @@ class ExploreMission:
         self.path_i = 1
         self.carrot = self.path[0].copy()
         self.goal_kind = kind
+        self._dwell_s = 0.0     # a path left mid-dwell (a touch) leaves none to the next
 
     def _follow(self, inp: FsmInput, pos: np.ndarray) -> bool:
         """Carrot along the path at the explore speed, never more than d_step ahead of the
@@ -377,7 +421,18 @@ class ExploreMission:
         leg = target - self.carrot
         dist = float(np.linalg.norm(leg))
         if dist < 1e-6:
+            # the carrot is at this waypoint: on to the next one; at the path's end, the
+            # path is flown once the vehicle is there too (or has dwelt DWELL_MAX_S): a
+            # back-off that ended with its carrot left the vehicle pressed on the wall it
+            # was to leave, and the next leg's turn on the spot swung a guard into it
+            if self.path_i == len(self.path) - 1:
+                self._dwell_s += inp.dt_s
+                if float(np.linalg.norm(pos - target)) >= self.ARRIVED_M \
+                        and self._dwell_s <= self.DWELL_MAX_S:
+                    self.sp_xy = self.carrot.copy()
+                    return True
             self.path_i += 1
+            self._dwell_s = 0.0
             return self._follow(inp, pos)
         u = leg / dist
         dt = inp.dt_s
@@ -398,11 +453,6 @@ class ExploreMission:
             self.vel_ff = self.ex.speed_m_s * u
         if float(np.linalg.norm(self.carrot - target)) < 1e-6:
             self.carrot = target.copy()
-            self._dwell_s += dt
-            if float(np.linalg.norm(pos - target)) < self.ARRIVED_M \
-                    or self.path_i < len(self.path) - 1 or self._dwell_s > self.DWELL_MAX_S:
-                self.path_i += 1
-                self._dwell_s = 0.0
         self.sp_xy = self.carrot.copy()
         return True
 
@@ -410,6 +460,16 @@ class ExploreMission:
     def _bounds_poly(self) -> np.ndarray:
         lo, hi = self._inner_lo, self._inner_hi
         return np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+
+    def _bounds_are_walls(self, events: list[MissionEvent]) -> None:
+        """The seek found no wall round the start: the bounds' inset rectangle is the
+        space (virtual walls, turned at without contact)."""
+        self._go(Step.BOUNDS_REACHED, events)
+        self.area_poly = self._bounds_poly()
+
+    def _space_poly(self) -> np.ndarray:
+        """The space being explored: the room's loop once closed, else the bounds."""
+        return self.area_poly if self.area_poly is not None else self._bounds_poly()
 
     def _ray_to_bounds(self, origin: np.ndarray, yaw: float) -> np.ndarray:
         u = np.array([math.cos(yaw), math.sin(yaw)])
@@ -447,7 +507,7 @@ class ExploreMission:
 
     def _lane_frame(self) -> tuple[np.ndarray, np.ndarray]:
         """Lanes along the long side of the space's minimum-area rectangle (fewest turns)."""
-        poly = self.area_poly if self.area_poly is not None else self._bounds_poly()
+        poly = self._space_poly()
         _, _, angle = min_area_rectangle(poly)
         u = np.array([math.cos(angle), math.sin(angle)])
         return u, np.array([-u[1], u[0]])
@@ -456,7 +516,7 @@ class ExploreMission:
         """The lane pieces still to fly: inside the space (``wall_margin_m`` from its
         boundary loop), clear of the plan's obstacles, not yet flown over (a lane's centre
         flown covers its strip: the footprint is wider than the spacing)."""
-        poly = self.area_poly if self.area_poly is not None else self._bounds_poly()
+        poly = self._space_poly()
         u, v = self._lane_frame()
         pu, pv = poly @ u, poly @ v
         sp = self.ex.lane_spacing_m
@@ -533,18 +593,73 @@ class ExploreMission:
         return t_s - self.t_start + home_s >= self.cfg.mission.max_time_s
 
     # ------------------------------------------------------------------ circle
+    ON_CLOSED_MAX_M = 0.3        # a circle sliding this far along a closed loop's points
+
+    def _on_closed_loop(self, inp: FsmInput, pos: np.ndarray) -> np.ndarray | None:
+        """Where a circle is sliding along something already circled to loop closure (the
+        room's walls, a closed obstacle), for ``ON_CLOSED_MAX_M`` of its path: the contact
+        point, else None. A circle that lost its obstacle and found the room's wall went
+        round the whole room (270 s) before it gave up; there is nothing new on a closed
+        loop, so the circle ends there, counted as a retouch."""
+        if not len(self._closed_pts) or self.sub is None \
+                or self.sub.state != State.TACTILE_TRAVERSAL:
+            self._on_closed_m, self._on_closed_xy = 0.0, None
+            return None
+        f_w = rot_body_to_world(inp.yaw_rad) @ np.asarray(inp.f_body_n, float)
+        n = float(np.linalg.norm(f_w))
+        if n < self.th.f_release_n:
+            return None
+        touch = pos - self.half_width_m * f_w / n
+        if float(np.min(np.linalg.norm(self._closed_pts - touch, axis=1))) >= self.RETOUCH_M:
+            self._on_closed_m, self._on_closed_xy = 0.0, None
+            return None
+        if self._on_closed_xy is not None:
+            self._on_closed_m += float(np.linalg.norm(pos - self._on_closed_xy))
+        self._on_closed_xy = pos.copy()
+        return touch if self._on_closed_m >= self.ON_CLOSED_MAX_M else None
+
     def _circle(self, inp: FsmInput, pos: np.ndarray, events: list[MissionEvent]) -> FsmOutput:
         assert self.sub is not None
         out = self.sub.step(inp)
         events += out.events
+        touch = self._on_closed_loop(inp, pos) if self.sub.state != State.DONE else None
+        if touch is not None:
+            self.retouches += 1
+            events.append(MissionEvent(EventKind.EXPLORE, f"explore: touched mapped ground "
+                                       f"again at ({touch[0]:.2f}, {touch[1]:.2f}) in a "
+                                       "circle, on a closed loop; ending the circle"))
+            events += self.sub.stop(inp.t_s, EndReason.STOPPED)
+            out.setpoint_xy_m = pos.copy()
         if float(np.linalg.norm(pos - self._circle_path[-1])) >= self.PATH_SAMPLE_M:
             self._circle_path.append(pos.copy())
+            self._circle_touching.append(self.sub.state in _IN_CONTACT)
+            if self.sub.state in _IN_CONTACT:
+                self._self_loop_k = self._self_loop_at()
+            if self._self_loop_k is not None:
+                events.append(MissionEvent(EventKind.EXPLORE, "explore: the circle's path "
+                                           "closed on itself away from its first contact: "
+                                           "a loop"))
+                events += self.sub.stop(inp.t_s, EndReason.STOPPED)
+                out.setpoint_xy_m = pos.copy()
         if self.sub.state != State.DONE:
             out.events = events
             out.end_reason = None
             return out
         reason = self.sub.end_reason
-        loop = self._simplified(np.array(self._circle_path))
+        path = np.array(self._circle_path)
+        if self._self_loop_k is not None:   # the loop the path closed, not the whole path
+            reason, path = EndReason.LOOP_CLOSED, path[self._self_loop_k:]
+        loop = self._simplified(path)
+        if reason == EndReason.LOOP_CLOSED:
+            self._closed_pts = np.vstack([self._closed_pts,
+                                          self.map_pts[self._circle_start_n:]])
+        # a circle that gave up stuck (after its Return to beside the wall it last touched)
+        # is tried once more from there, straight at that wall: what it left unmapped is
+        # otherwise never touched again (its mapped sides' inflation can hide the rest)
+        retry_to = None
+        if reason == EndReason.STUCK_GAVE_UP and not self._circle_is_retry \
+                and self.sub.last_contact_xy is not None:
+            retry_to = self.sub.last_contact_xy + self.RETRY_REACH_M * self.sub.last_contact_cn_w
         self._end_circle()
         self.sp_xy = out.setpoint_xy_m.copy()
         self.yaw_sp = out.yaw_sp_rad
@@ -553,6 +668,8 @@ class ExploreMission:
         leave = pos + self.BACKOFF_M * f_w / max(float(np.linalg.norm(f_w)), 1e-9) \
             if float(np.linalg.norm(f_w)) > self.th.f_release_n else None
         if reason == EndReason.LOOP_CLOSED and len(loop) >= 3:
+            # its path is where the vehicle touched: plans keep the clearance off it too
+            self.grid.block_band(path, self.radius_m + self.ex.clearance_m - self.half_width_m)
             if points_in_polygon(self.start_xy[None, :], loop)[0]:
                 self.room_closed = True
                 self.area_poly = loop
@@ -566,6 +683,11 @@ class ExploreMission:
                 self._go(Step.OBSTACLE_CLOSED, events)
         else:
             self._go(Step.CIRCLE_FAILED, events)
+            if retry_to is not None:
+                events.append(MissionEvent(EventKind.EXPLORE, "explore: the circle gave up; "
+                                           "back to where it last touched, to go round again"))
+                self._set_path([pos, retry_to], "retry")
+                return self._output(events)
         if leave is not None:
             self._set_path([pos, leave], "backoff")
         else:
@@ -573,6 +695,37 @@ class ExploreMission:
         return self._output(events)
 
     LOOP_TOL_M = 0.02            # the circle's path, simplified to within this
+    SELF_LOOP_SKIP_M = 0.8       # a self-loop never ends in the circle's first stretch
+    SELF_LOOP_MIN_AREA_M2 = 0.2  # nor encloses less (a path retraced after a reversal)
+
+    def _self_loop_at(self) -> int | None:
+        """Where the circle's path, at its newest sample, has come back within the loop
+        tolerance of an earlier sample at least ``loop_min_travel_m`` of path ago, other
+        than in its first ``SELF_LOOP_SKIP_M`` (that closure, at the first contact, is the
+        state machine's own), enclosing at least ``SELF_LOOP_MIN_AREA_M2``: that sample's
+        index, else None (both samples in contact: a Return flown back along the path is
+        no loop). A circle that lost its obstacle in a recovery and found the room's wall
+        went round the room and never came back to its first contact; the loop it did close
+        is the room's boundary all the same."""
+        path = self._circle_path
+        ms = self._circle_cfg.mission
+        if len(path) < 3:
+            return None
+        p = np.asarray(path)
+        touching = np.asarray(self._circle_touching, bool) \
+            if len(self._circle_touching) == len(p) else np.ones(len(p), bool)
+        seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        cand = np.nonzero((s >= self.SELF_LOOP_SKIP_M) & (s[-1] - s >= ms.loop_min_travel_m)
+                          & touching
+                          & (np.linalg.norm(p - p[-1], axis=1) < ms.loop_tolerance_m))[0]
+        for k in cand:
+            q = p[k:]
+            area = 0.5 * abs(float(np.dot(q[:, 0], np.roll(q[:, 1], -1))
+                                   - np.dot(q[:, 1], np.roll(q[:, 0], -1))))
+            if area >= self.SELF_LOOP_MIN_AREA_M2:
+                return int(k)
+        return None
 
     def _simplified(self, path: np.ndarray) -> np.ndarray:
         """The circle's path with its corners kept (Douglas-Peucker): its polygon tests
@@ -587,9 +740,33 @@ class ExploreMission:
         self._mapper_reset = True
 
     # ------------------------------------------------------------------ home
+    HOME_TOUCHES_MAX = 8         # touches on the way home before it holds where it is
+
     def _home(self, inp: FsmInput, pos: np.ndarray, events: list[MissionEvent]) -> None:
+        """Along the planned path home; a touch on the way backs off and plans again
+        (a path over known free cells can still clip a corner: without this a vehicle
+        pressed on it with the carrot held d_step ahead stayed there till the time bound)."""
+        contact = self._contact(inp, pos)
+        if contact is not None:
+            touch_xy, push = contact
+            self._home_touches += 1
+            if self._is_mapped(touch_xy):
+                self.retouches += 1
+                what = "touched mapped ground again"
+            else:
+                what = "touched something on the way home"
+            events.append(MissionEvent(EventKind.EXPLORE, f"explore: {what} at "
+                                       f"({touch_xy[0]:.2f}, {touch_xy[1]:.2f}); backing off"))
+            self._back_off(pos, touch_xy, push)
+            return
         if self._follow(inp, pos):
             return
+        if self.goal_kind == "backoff":
+            if self._home_touches < self.HOME_TOUCHES_MAX:
+                self._plan_home(pos, events)
+                return
+            events.append(MissionEvent(EventKind.EXPLORE, f"explore: {self._home_touches} "
+                                       "touches on the way home; holding here"))
         if float(np.linalg.norm(pos - self.start_xy)) <= self.ex.home_tolerance_m \
                 or self.path_i >= len(self.path):
             self.end_reason = self._home_reason

@@ -83,7 +83,10 @@ The ``snamd`` profile keeps those states and adds:
 * loop closure: back within ``loop_tolerance_m`` of the first contact position after at
   least ``loop_min_travel_m`` in contact, having been at least ``loop_min_extent_m`` from
   it (2 m of pivots and recoveries round the first contact in an acute corner of a room
-  once closed a "loop" with no map) -> Done (loop closed);
+  once closed a "loop" with no map) -> Done (loop closed), after ``loop_overlap_m`` more
+  in contact (0 by default; the explore mission's circles go 0.5 m on, because mapping
+  starts only once the first Turning is done, so the arc round the first touch is
+  otherwise left out of the map);
 * explicit end reasons (loop closed, max time, stuck gave up, fault, stopped).
 
 Facts from the thesis lab's code that the thesis leaves out, and what is done with them:
@@ -205,6 +208,7 @@ class SnamFsm:
         self._cn_rate_rad_s = 0.0                  # continuous: how fast C_n turns (world)
         self._touch_s = 0.0                        # continuous: a guard held touching
         self._ahead_s = 0.0                        # continuous: pushed back from ahead
+        self._hit_s: float | None = None           # continuous: since a hit from ahead
         self._face_lam_w: np.ndarray | None = None
         self.end_reason: EndReason | None = None
         self._hold_here = False
@@ -233,6 +237,7 @@ class SnamFsm:
         # progress, recover, loop closure
         self.visited: set[tuple[int, int]] = set()
         self.no_progress_s = 0.0
+        self._progress_cn_w: np.ndarray | None = None   # the held normal at the last progress
         self.progress_cells_since_recover = 0
         self.good_cn_world: np.ndarray | None = None
         self.good_lam_world: np.ndarray | None = None
@@ -252,6 +257,7 @@ class SnamFsm:
         self._return_deadline_s = 0.0
         self.travel_m = 0.0
         self.extent_m = 0.0     # farthest from the first contact, in contact
+        self._closed_at_m: float | None = None   # travel_m when the loop closed (overlap)
         self.last_xy: np.ndarray | None = None
 
     # ------------------------------------------------------------------ helpers
@@ -377,6 +383,8 @@ class SnamFsm:
 
     TOUCH_S = 0.1
     AHEAD_S = 0.1
+    AHEAD_HIT = 1.25
+    AHEAD_HIT_S = 0.25
     def _on_curve(self) -> bool:
         """Continuous mode: the held normal has been turning clockwise faster than
         ``CURVE_RATE_RAD_S`` (a convex curve, not a corner)."""
@@ -528,10 +536,21 @@ class SnamFsm:
     RETURN_SETTLE_S = 5.0
 
     def _note_progress(self, pos: np.ndarray, dt: float) -> None:
-        """New ground covered in contact = progress (a coarse visited-cell set)."""
+        """New ground covered in contact = progress (a coarse visited-cell set). Continuous
+        mode: so is the held normal turning ``PROGRESS_TURN_DEG`` since the last progress.
+        In a concave corner the vehicle stands wedged while the normal turns from the wall
+        it followed to the one ahead (90 deg at NORMAL_RATE_RAD_S: ~3 s); counted as no
+        progress, every corner of a room seen from inside ran out ``stuck_time_s`` just as
+        the normal reached the new wall and spent a recovery (12 s) on it, and three in a
+        row gave the room up."""
         res = self.ms.stuck_progress_m
         cell = (int(math.floor(pos[0] / res)), int(math.floor(pos[1] / res)))
-        if cell not in self.visited:
+        cn_w = self._cn_w if self.continuous else None
+        turned = cn_w is not None and self._progress_cn_w is not None and float(
+            cn_w @ self._progress_cn_w) < math.cos(math.radians(self.PROGRESS_TURN_DEG))
+        if cn_w is not None and (self._progress_cn_w is None or turned):
+            self._progress_cn_w = cn_w.copy()
+        if cell not in self.visited or turned:
             self.visited.add(cell)
             self.no_progress_s = 0.0
             self.progress_cells_since_recover += 1
@@ -622,9 +641,16 @@ class SnamFsm:
                 and self.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
                 and self.travel_m >= self.ms.loop_min_travel_m
                 and self.extent_m >= self.ms.loop_min_extent_m
+                and self._closed_at_m is None
                 and np.linalg.norm(pos - self.first_contact_xy) < self.ms.loop_tolerance_m):
+            self._closed_at_m = self.travel_m
+        if self._closed_at_m is not None and self.state != State.DONE and (
+                self.travel_m >= self._closed_at_m + self.ms.loop_overlap_m
+                or self.state not in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)):
             events.append(MissionEvent(EventKind.LOOP_CLOSED,
-                                       f"loop closed after {self.travel_m:.2f} m in contact"))
+                                       f"loop closed after {self._closed_at_m:.2f} m in contact"
+                                       + (f" (+{self.travel_m - self._closed_at_m:.2f} m "
+                                          "overlap)" if self.ms.loop_overlap_m > 0 else "")))
             self._finish(EndReason.LOOP_CLOSED, inp.t_s, events, pos, Event.LOOP_CLOSED)
 
         if self.state != State.DONE:
@@ -737,10 +763,23 @@ class SnamFsm:
             self._track_normal(f, rot, inp.dt_s, inp.t_s - self.t_state >= th.contact_settle_s)
             self._renamed = self.cn != name
             # a wall ahead along lambda (at any angle), pushing back for AHEAD_S: a concave
-            # corner (not one spike of the force estimate's noise)
-            ahead = float(f @ self.lam_b) < -th.f_contact_n
-            self._ahead_s = self._ahead_s + inp.dt_s if ahead else 0.0
-            new_cn = self.lam if self._ahead_s >= self.AHEAD_S else None
+            # corner (not one spike of the force estimate's noise), or a hit past AHEAD_HIT
+            # x f_0 while the face goes on under the leading guard, followed within
+            # AHEAD_HIT_S by the followed wall's force falling below f_release: that guard
+            # striking the wall ahead bounces the vehicle off both walls (one 3.8 N sample,
+            # then 1.1 N), and the followed wall's contact then lost read as the face's end:
+            # a pivot, into the corner (a room's every corner, seen from inside). A spike
+            # with the wall still pressed is noise; past the face's end a spike along lambda
+            # is the pivot's own (read as a hit there, 9 of 60 convex flights failed)
+            push_ahead = -float(f @ self.lam_b)
+            self._ahead_s = self._ahead_s + inp.dt_s if push_ahead > th.f_contact_n else 0.0
+            if not self._past_end and push_ahead > self.AHEAD_HIT * th.f_contact_n:
+                self._hit_s = 0.0
+            elif self._hit_s is not None:
+                self._hit_s = self._hit_s + inp.dt_s if self._hit_s < self.AHEAD_HIT_S \
+                    else None
+            bounced = self._hit_s is not None and -float(f @ self.cn_b) < th.f_release_n
+            new_cn = self.lam if (self._ahead_s >= self.AHEAD_S or bounced) else None
         else:
             lam_axis = self.lam[1]
             new_cn = contact_normal_from_force(f, th.f_contact_n, lam_axis)
@@ -857,6 +896,7 @@ class SnamFsm:
         self._lead_lost_s = 0.0
         self._past_end = False
         self._twist_s = 0.0
+        self._hit_s = None
         self._face_start_xy: np.ndarray | None = None
         self.t_state = t
 
@@ -985,6 +1025,7 @@ class SnamFsm:
     RECOVER_ARRIVED_M = 0.03
     RECOVER_PHASE_S = 6.0          # each recovery phase's time bound
     PROGRESS_CELLS_RESET = 20      # new cells in contact that forgive past recoveries
+    PROGRESS_TURN_DEG = 10.0       # continuous: the held normal turning this far is progress
     TWIST_RAD = math.radians(10.0)
     TWIST_S = 0.2
     RECOVER_SEARCH_M = 0.6

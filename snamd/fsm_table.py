@@ -101,6 +101,10 @@ TRANSITIONS: tuple[Transition, ...] = (
                "back at the first contact after loop_min_travel in contact (thesis "
                "profile too: its stop rule)"),
     Transition(S.TACTILE_TURNING, E.LOOP_CLOSED, S.DONE, "snamd", "as from Traversal"),
+    *(Transition(s, E.LOOP_CLOSED, S.DONE, "snamd",
+                 "the loop had closed, and its mission.loop_overlap_m past it was cut short "
+                 "(the contact lost on the way)")
+      for s in (S.EXPLORATION, S.RECOVER)),
     *(Transition(s, E.MAX_TIME, S.DONE, "snamd", "mission.max_time_s elapsed")
       for s in _FLYING),
     *(Transition(s, E.STOP, S.DONE, "snamd",

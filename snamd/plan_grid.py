@@ -105,6 +105,12 @@ class PlanGrid:
         mask = points_in_polygon(c, poly_xy).reshape(self.shape)
         self.blocked |= mask if inside else ~mask
 
+    def block_band(self, path_xy: np.ndarray, band_r_m: float) -> None:
+        """Block the cells within ``band_r_m`` of a closed loop's path: the vehicle was
+        touching there, so a plan along the loop's edge would touch again."""
+        self._stamp(self.blocked, np.asarray(path_xy, float).reshape(-1, 2),
+                    _disc_offsets(band_r_m / self.cell_m))
+
     def lookup(self, pts_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For many points (N, 2): (inside the grid, blocked, known free), each (N,) bool;
         a point outside the grid is blocked and not free."""

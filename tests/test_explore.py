@@ -145,6 +145,95 @@ def test_the_time_bound_sends_it_home_with_time_left():
     assert np.linalg.norm(path[-1]) <= cfg.mission.explore.home_tolerance_m
 
 
+def test_each_circle_gets_the_overlap_and_a_time_bound_for_the_rooms_walls():
+    """A circle's machine runs the circumnavigation with ``circle_overlap_m`` past its
+    loop closure, and a time bound large enough for the walls of a room that fills the
+    bounds (at least ``circle_max_time_s``)."""
+    small = ExploreMission(config_from_dict({"mission": {"kind": "explore", "explore": {
+        "bounds_min_enu_m": [-1.0, -1.0], "bounds_max_enu_m": [1.0, 1.0]}}}))
+    big_cfg = config_from_dict({"mission": {"kind": "explore", "explore": {
+        "bounds_min_enu_m": [-5.0, -4.0], "bounds_max_enu_m": [5.0, 4.0],
+        "circle_overlap_m": 0.3}}})
+    big = ExploreMission(big_cfg)
+    assert small._circle_cfg.mission.max_time_s == small.ex.circle_max_time_s == 240.0
+    walls_s = 1.2 * 36.0 / big_cfg.control.traverse_speed_m_s
+    assert big._circle_cfg.mission.max_time_s == pytest.approx(walls_s)
+    assert big._circle_cfg.mission.loop_overlap_m == 0.3
+    assert small._circle_cfg.mission.loop_overlap_m == 0.5
+    assert small._circle_cfg.mission.kind == "circumnavigate"
+
+
+def test_a_new_path_gets_its_whole_dwell():
+    """A path left while dwelling at its end (a touch) does not shorten the next one's:
+    a back-off that ended early left the vehicle pressed on a wall, to turn into it."""
+    m = ExploreMission(config_from_dict({"mission": {"kind": "explore"}}))
+    m._set_path([np.zeros(2), np.array([0.1, 0.0])], "seek")
+    m._dwell_s = 2.9
+    m._set_path([np.zeros(2), np.array([-0.2, 0.0])], "backoff")
+    inp = FsmInput(0.0, DT, np.zeros(2), 0.0, 0.0, np.zeros(2))
+    for _ in range(int(1.5 / DT)):          # the carrot is there in 0.8 s, the vehicle not
+        assert m._follow(inp, np.zeros(2))
+    assert m.path_i == 1 and m._dwell_s > 0.0
+
+
+def test_a_circle_that_closes_on_itself_away_from_its_first_contact_is_a_loop():
+    """The path of a circle that lost its obstacle and went round the room's wall comes
+    back to itself, not to its first contact: that loop (and only it) is found; a path
+    retraced after a reversal encloses nothing and is not one."""
+    m = ExploreMission(config_from_dict({"mission": {"kind": "explore"}}))
+
+    def sampled(corners, step=0.05):
+        pts = []
+        for a, b in zip(corners[:-1], corners[1:], strict=True):
+            n = max(1, int(np.ceil(np.linalg.norm(np.subtract(b, a)) / step)))
+            pts += [np.asarray(a, float) + (np.subtract(b, a)) * i / n for i in range(n)]
+        return pts + [np.asarray(corners[-1], float)]
+
+    # 1 m to the wall, then round a 1.5 x 1.5 m loop back to the point 1.2 m along
+    m._circle_path = sampled([(0, 0), (1.2, 0), (1.5, 0), (1.5, 1.5), (0, 1.5), (0, 0.0),
+                              (1.2, 0.0)])
+    k = m._self_loop_at()
+    assert k is not None and np.linalg.norm(m._circle_path[k] - (1.2, 0.0)) < 0.12
+    m._circle_path = m._circle_path[:-40]         # on the way back, at (0, 0.5)
+    assert m._self_loop_at() is None
+    m._circle_path = sampled([(0, 0), (3.0, 0.0), (1.0, 0.02)])     # out and back
+    assert m._self_loop_at() is None
+
+
+def test_a_touch_on_the_way_home_backs_off_and_plans_again():
+    """Home over known cells can still clip a corner: pressed there with the carrot held
+    d_step ahead, the vehicle stayed till the time bound. It backs off along the push,
+    marks the place and plans home again; after HOME_TOUCHES_MAX it holds where it is."""
+    cfg = config_from_dict({"mission": {"kind": "explore", "explore": {
+        "bounds_min_enu_m": [-3.0, -3.0], "bounds_max_enu_m": [3.0, 3.0]}}})
+    m = ExploreMission(cfg)
+    free = FsmInput(0.0, DT, np.zeros(2), 0.0, 0.0, np.zeros(2))
+    m.step(free)
+    for x in np.arange(0.0, 1.5, 0.05):                 # flown out along +x: known free
+        m.grid.mark_free(np.array([x, 0.0]))
+    m.phase = Phase.HOME
+    pos = np.array([1.4, 0.0])
+    m._plan_home(pos, [])
+    assert m.goal_kind == "home"
+    pressed = FsmInput(1.0, DT, pos, math.pi, 0.0, np.array([-2.0, 0.0]))  # a wall at -x
+    out = m.step(pressed)
+    assert m.goal_kind == "backoff" and m.phase == Phase.HOME
+    assert any("on the way home" in e for e in out.events)
+    back = m.path[-1]
+    assert back[0] > pos[0] + 0.15                      # along the push, away from it
+    assert m.grid.is_blocked(pos - np.array([m.half_width_m, 0.0]))
+    for _ in range(m.HOME_TOUCHES_MAX - 1):             # it keeps touching: then holds
+        m._set_path([pos, pos], "home")
+        m.step(pressed)
+    texts, t, p = [], 2.0, pos
+    while m.phase != Phase.DONE and t < 12.0:           # flies the last back-off, then holds
+        out = m.step(FsmInput(t, DT, p, math.pi, 0.0, np.zeros(2)))
+        texts += out.events
+        p, t = out.setpoint_xy_m.copy(), t + DT
+    assert m.phase == Phase.DONE and m.end_reason == EndReason.EXPLORED
+    assert any("touches on the way home; holding here" in e for e in texts)
+
+
 def test_stop_ends_it_where_it_is():
     cfg = config_from_dict({"mission": {"kind": "explore"}})
     m = ExploreMission(cfg)
@@ -198,3 +287,26 @@ def test_the_demo_gives_the_daemon_the_world_as_bounds_inside_its_geofence():
     assert data["mission"]["explore"]["bounds_max_enu_m"] == [4.0, 3.0]
     snam = with_explore(config_from_dict({}), world)
     assert snam.mission.kind == "explore" and snam.mission.explore.bounds_max_enu_m[1] > 2.5
+
+
+def test_the_sim_and_the_demo_give_a_room_twenty_minutes_unless_told():
+    """An explore mission whose config keeps the default time bound (one obstacle's
+    600 s) gets ``explore_setup.MAX_TIME_S`` in the sim and the demo: room_4obs needs ~10
+    min and the demo's 600 s once ended it ``max_time`` with two obstacles unvisited."""
+    from sim_bridge.demo import demo_daemon_config
+    from sim_bridge.explore_setup import MAX_TIME_S, with_explore
+    from sim_bridge.worlds import load_world
+
+    world = load_world("room_4obs")
+    assert with_explore(config_from_dict({}), world).mission.max_time_s == MAX_TIME_S == 1200
+    told = config_from_dict({"mission": {"max_time_s": 900.0}})
+    assert with_explore(told, world).mission.max_time_s == 900.0
+    data = demo_daemon_config(None, mav_port=1, arm_port=2, speed=1.0, profile=None,
+                              max_time_s=None, explore_world=world)
+    assert data["mission"]["max_time_s"] == MAX_TIME_S
+    data = demo_daemon_config({"mission": {"max_time_s": 700.0}}, mav_port=1, arm_port=2,
+                              speed=1.0, profile=None, max_time_s=None, explore_world=world)
+    assert data["mission"]["max_time_s"] == 700.0
+    data = demo_daemon_config(None, mav_port=1, arm_port=2, speed=1.0, profile=None,
+                              max_time_s=300.0, explore_world=world)
+    assert data["mission"]["max_time_s"] == 300.0

@@ -44,3 +44,28 @@ def test_a_room_is_explored_in_lock_step(tmp_path):
     assert (tmp_path / "obstacles.json").exists() and (tmp_path / "map.yaml").exists()
     texts = [str(e) for _, e in res.events]
     assert not any("touched mapped ground again" in x for x in texts)
+
+
+SQUARE_ROOM = """
+name: square_room
+start: [0.0, 0.0, 20.0]
+obstacles:
+  - name: room
+    wall: [[-1.3, -1.1], [1.4, -1.1], [1.4, 1.2], [-1.3, 1.2], [-1.3, -1.1]]
+    thickness: 0.05
+"""
+
+
+def test_a_rooms_corners_are_turned_without_a_recovery(tmp_path):
+    """A room's walls from inside, continuous normal (the explore mission's): each of its
+    four concave corners is turned in contact, the held normal swinging from one wall to
+    the next while the vehicle stands wedged, which is progress, not a stall (every corner
+    of the generated rooms once ran out ``stuck_time_s`` and spent a recovery)."""
+    world = world_from_dict(yaml.safe_load(SQUARE_ROOM))
+    cfg = config_from_dict({"control": {"normal_mode": "continuous"},
+                            "mission": {"max_time_s": 300.0}})
+    res = run_sim(world, cfg, tmp_path, seed=0, write_png=False, record=False)
+    texts = [str(e) for _, e in res.events]
+    assert res.end_reason == EndReason.LOOP_CLOSED, texts[-5:]
+    assert not any("RECOVER" in x for x in texts), [x for x in texts if "RECOVER" in x]
+    assert res.metrics["map"]["coverage"] >= 0.85

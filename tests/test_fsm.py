@@ -917,9 +917,10 @@ def test_something_in_the_way_back_ends_the_return_there():
     np.testing.assert_array_equal(d.out.setpoint_xy_m, d.pos)
 
 
-def circle_loop(profile: str, r: float = 0.382, speed: float = 0.3, t_max: float = 12.0):
+def circle_loop(profile: str, r: float = 0.382, speed: float = 0.3, t_max: float = 12.0,
+                **sections):
     """Contact at P0, then in contact round a circle through P0 (2.4 m) at ``speed``."""
-    d = Drive(profile, pos=(2.0, 1.0), yaw=0.0)
+    d = Drive(profile, pos=(2.0, 1.0), yaw=0.0, **sections)
     d.to_traversal()
     p0 = d.fsm.first_contact_xy.copy()
     centre = p0 + [0.0, r]
@@ -950,6 +951,43 @@ def test_snamd_loop_closure():
     assert any(e.startswith("loop closed after") for e in out.events)
     np.testing.assert_array_equal(out.setpoint_xy_m, d.pos)
     assert d.fsm.travel_m == pytest.approx(arc, rel=0.01)
+
+
+def test_loop_overlap_goes_on_past_the_closure_by_that_much():
+    """``loop_overlap_m`` (the explore mission's circles): the loop closes at the same
+    place, and the machine goes on in contact that much further before it ends, so the
+    arc round the first touch is mapped too."""
+    _, _, plain = circle_loop("snamd")
+    d, _, rows = circle_loop("snamd", mission={"loop_overlap_m": 0.5})
+    closed_arc = next(r[1] for r in plain if r[2].state == State.DONE)
+    i = next(i for i, r in enumerate(rows) if r[2].state == State.DONE)
+    assert all(r[2].state == State.TACTILE_TRAVERSAL for r in rows[:i])
+    assert rows[i][1] == pytest.approx(closed_arc + 0.5, abs=0.02)
+    assert rows[i][2].end_reason == EndReason.LOOP_CLOSED
+    assert any("(+0.50 m overlap)" in e for e in rows[i][2].events)
+
+
+def test_an_overlap_cut_short_still_ends_with_the_loop_closed():
+    """Contact lost during the overlap (the machine pivots, turns, recovers): the loop
+    had closed, so the mission ends ``loop_closed`` from whichever state it is in."""
+    _, _, plain = circle_loop("snamd")
+    closed_k = next(k for k, r in enumerate(plain) if r[2].state == State.DONE)
+    d = Drive("snamd", pos=(2.0, 1.0), yaw=0.0, mission={"loop_overlap_m": 2.0})
+    d.to_traversal()
+    p0 = d.fsm.first_contact_xy.copy()
+    centre = p0 + [0.0, 0.382]
+    for k in range(1, closed_k + 10):
+        a = -math.pi / 2 + 0.3 * k * DT / 0.382
+        d.step(f=(-1.25, 0.0), pos=centre + 0.382 * np.array([math.cos(a), math.sin(a)]))
+    assert d.fsm._closed_at_m is not None and d.out.state == State.TACTILE_TRAVERSAL
+    texts = []
+    for _ in range(int(60.0 / DT)):         # nothing touched any more: free air
+        out = d.step(f=(0.0, 0.0))
+        texts += out.events
+        if out.state == State.DONE:
+            break
+    assert out.state == State.DONE and out.end_reason == EndReason.LOOP_CLOSED
+    assert any("-> RECOVER" in t for t in texts), texts      # ended from Recover
 
 
 def test_thesis_stops_by_the_same_loop_closure_rule():
