@@ -75,7 +75,7 @@ class Step(enum.Enum):
     FENCE_DONE = "once round the bounds"
     LANES_DONE = "no lane left unswept"
     TIME_UP = "time left is what the flight home needs"
-    HOME_REACHED = "back at the start"
+    HOME_REACHED = "back at the start, or held where the way home stays blocked"
     STOPPED = "stopped from outside"
 
 
@@ -579,6 +579,7 @@ class ExploreMission:
         self._plan_home(pos, events)
 
     def _plan_home(self, pos: np.ndarray, events: list[MissionEvent]) -> None:
+        """Over known free cells when they reach the start, else across unknown ones too."""
         if self._plan_to(pos, self.start_xy, "home", known_only=True) \
                 or self._plan_to(pos, self.start_xy, "home"):
             return
@@ -770,7 +771,10 @@ class ExploreMission:
         if float(np.linalg.norm(pos - self.start_xy)) <= self.ex.home_tolerance_m \
                 or self.path_i >= len(self.path):
             self.end_reason = self._home_reason
-            events.append(MissionEvent(EventKind.EXPLORE, f"explore: home, "
+            off = float(np.linalg.norm(pos - self.start_xy))
+            where = "home" if off <= self.ex.home_tolerance_m else \
+                f"ended {off:.2f} m from the start"
+            events.append(MissionEvent(EventKind.EXPLORE, f"explore: {where}, "
                                        f"{self.obstacles_closed} obstacle(s) circled, "
                                        f"{self.retouches} retouch(es)"))
             self._go(Step.HOME_REACHED, events)
