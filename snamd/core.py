@@ -25,7 +25,7 @@ from .config_schema import SnamConfig
 from .explore import ExploreMission
 from .filters import make_wrench_filter, make_yaw_rate_filter
 from .frames import rot_body_to_world, wrap_2pi, yaw_from_quat
-from .fsm import AXES, FsmInput, SnamFsm
+from .fsm import AXES, IN_CONTACT_STATES, FsmInput, SnamFsm
 from .mapping import make_mapper
 from .types import (
     ArmAngles,
@@ -145,7 +145,7 @@ class Core:
         # the contact mapper maps the faces in Traversal: while pivoting on a corner the
         # touching rim point is the corner itself, already mapped as the face's last point
         # (and the axis-aligned normal of the arm model does not hold while the guard rolls)
-        map_states = (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING) \
+        map_states = IN_CONTACT_STATES \
             if self.cfg.mapping.mapper == "block" else (State.TACTILE_TRAVERSAL,)
         if self.mapping_on and out.state in map_states:
             cn = out.contact_normal_body

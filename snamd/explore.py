@@ -43,12 +43,13 @@ import numpy as np
 
 from .config_schema import SnamConfig
 from .frames import angle_diff, rot_body_to_world, wrap_2pi
-from .fsm import FsmInput, FsmOutput, SnamFsm, contact_normal_from_force
+from .fsm import IN_CONTACT_STATES, FsmInput, FsmOutput, SnamFsm, contact_normal_from_force
 from .geometry import (
     douglas_peucker,
     min_area_rectangle,
     point_segment_distance,
     points_in_polygon,
+    polygon_signed_area_m2,
 )
 from .plan_grid import PlanGrid
 from .types import EndReason, EventKind, MissionEvent, State
@@ -111,8 +112,6 @@ def explore_document() -> str:
               f"{step.value} |" for (src, step), dst in TRANSITIONS.items()]
     return "\n".join(lines) + "\n"
 
-
-_IN_CONTACT = (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
 
 _PHASE_STATE = {Phase.SEEK: State.EXPLORATION, Phase.FENCE: State.EXPLORATION,
                 Phase.SWEEP: State.EXPLORATION, Phase.HOME: State.RETURN,
@@ -303,15 +302,20 @@ class ExploreMission:
         self._plan_seek(pos)
 
     # ------------------------------------------------------------------ travel
+    @staticmethod
+    def _force_w(inp: FsmInput) -> tuple[np.ndarray, float]:
+        """The contact force in the world frame (N), and its size."""
+        f_w = rot_body_to_world(inp.yaw_rad) @ np.asarray(inp.f_body_n, float)
+        return f_w, float(np.linalg.norm(f_w))
+
     def _contact(self, inp: FsmInput, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """A contact (the force past f_0; none while backing off): where it is (world) and
         the unit push away from it."""
-        f = np.asarray(inp.f_body_n, float)
-        if self.goal_kind == "backoff" or contact_normal_from_force(f, self.th.f_contact_n) \
-                is None:
+        if self.goal_kind == "backoff" or contact_normal_from_force(
+                np.asarray(inp.f_body_n, float), self.th.f_contact_n) is None:
             return None
-        f_w = rot_body_to_world(inp.yaw_rad) @ f
-        push = f_w / max(float(np.linalg.norm(f_w)), 1e-9)
+        f_w, n = self._force_w(inp)
+        push = f_w / max(n, 1e-9)
         return pos - self.half_width_m * push, push
 
     def _is_mapped(self, xy: np.ndarray) -> bool:
@@ -606,8 +610,7 @@ class ExploreMission:
                 or self.sub.state != State.TACTILE_TRAVERSAL:
             self._on_closed_m, self._on_closed_xy = 0.0, None
             return None
-        f_w = rot_body_to_world(inp.yaw_rad) @ np.asarray(inp.f_body_n, float)
-        n = float(np.linalg.norm(f_w))
+        f_w, n = self._force_w(inp)
         if n < self.th.f_release_n:
             return None
         touch = pos - self.half_width_m * f_w / n
@@ -619,6 +622,14 @@ class ExploreMission:
         self._on_closed_xy = pos.copy()
         return touch if self._on_closed_m >= self.ON_CLOSED_MAX_M else None
 
+    def _stop_circle(self, inp: FsmInput, pos: np.ndarray, out: FsmOutput,
+                     events: list[MissionEvent], why: str) -> None:
+        """End the circle's machine from here, holding where the vehicle is."""
+        assert self.sub is not None
+        events.append(MissionEvent(EventKind.EXPLORE, f"explore: {why}"))
+        events += self.sub.stop(inp.t_s, EndReason.STOPPED)
+        out.setpoint_xy_m = pos.copy()
+
     def _circle(self, inp: FsmInput, pos: np.ndarray, events: list[MissionEvent]) -> FsmOutput:
         assert self.sub is not None
         out = self.sub.step(inp)
@@ -626,22 +637,17 @@ class ExploreMission:
         touch = self._on_closed_loop(inp, pos) if self.sub.state != State.DONE else None
         if touch is not None:
             self.retouches += 1
-            events.append(MissionEvent(EventKind.EXPLORE, f"explore: touched mapped ground "
-                                       f"again at ({touch[0]:.2f}, {touch[1]:.2f}) in a "
-                                       "circle, on a closed loop; ending the circle"))
-            events += self.sub.stop(inp.t_s, EndReason.STOPPED)
-            out.setpoint_xy_m = pos.copy()
+            self._stop_circle(inp, pos, out, events, f"touched mapped ground again at "
+                              f"({touch[0]:.2f}, {touch[1]:.2f}) in a circle, on a closed "
+                              "loop; ending the circle")
         if float(np.linalg.norm(pos - self._circle_path[-1])) >= self.PATH_SAMPLE_M:
             self._circle_path.append(pos.copy())
-            self._circle_touching.append(self.sub.state in _IN_CONTACT)
-            if self.sub.state in _IN_CONTACT:
+            self._circle_touching.append(self.sub.state in IN_CONTACT_STATES)
+            if self.sub.state in IN_CONTACT_STATES:
                 self._self_loop_k = self._self_loop_at()
             if self._self_loop_k is not None:
-                events.append(MissionEvent(EventKind.EXPLORE, "explore: the circle's path "
-                                           "closed on itself away from its first contact: "
-                                           "a loop"))
-                events += self.sub.stop(inp.t_s, EndReason.STOPPED)
-                out.setpoint_xy_m = pos.copy()
+                self._stop_circle(inp, pos, out, events, "the circle's path closed on itself "
+                                  "away from its first contact: a loop")
         if self.sub.state != State.DONE:
             out.events = events
             out.end_reason = None
@@ -665,9 +671,8 @@ class ExploreMission:
         self.sp_xy = out.setpoint_xy_m.copy()
         self.yaw_sp = out.yaw_sp_rad
         # the circle ends pressed on what it went round: away from it first, then the plan
-        f_w = rot_body_to_world(inp.yaw_rad) @ np.asarray(inp.f_body_n, float)
-        leave = pos + self.BACKOFF_M * f_w / max(float(np.linalg.norm(f_w)), 1e-9) \
-            if float(np.linalg.norm(f_w)) > self.th.f_release_n else None
+        f_w, n = self._force_w(inp)
+        leave = pos + self.BACKOFF_M * f_w / max(n, 1e-9) if n > self.th.f_release_n else None
         if reason == EndReason.LOOP_CLOSED and len(loop) >= 3:
             # its path is where the vehicle touched: plans keep the clearance off it too
             self.grid.block_band(path, self.radius_m + self.ex.clearance_m - self.half_width_m)
@@ -713,18 +718,14 @@ class ExploreMission:
         if len(path) < 3:
             return None
         p = np.asarray(path)
-        touching = np.asarray(self._circle_touching, bool) \
-            if len(self._circle_touching) == len(p) else np.ones(len(p), bool)
+        touching = np.asarray(self._circle_touching, bool)
         seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
         s = np.concatenate([[0.0], np.cumsum(seg)])
         cand = np.nonzero((s >= self.SELF_LOOP_SKIP_M) & (s[-1] - s >= ms.loop_min_travel_m)
                           & touching
                           & (np.linalg.norm(p - p[-1], axis=1) < ms.loop_tolerance_m))[0]
         for k in cand:
-            q = p[k:]
-            area = 0.5 * abs(float(np.dot(q[:, 0], np.roll(q[:, 1], -1))
-                                   - np.dot(q[:, 1], np.roll(q[:, 0], -1))))
-            if area >= self.SELF_LOOP_MIN_AREA_M2:
+            if abs(polygon_signed_area_m2(p[k:])) >= self.SELF_LOOP_MIN_AREA_M2:
                 return int(k)
         return None
 

@@ -179,6 +179,9 @@ class FsmOutput:
     mapper_reset: bool = False             # explore: one obstacle done, the next gets a new mapper
 
 
+IN_CONTACT_STATES = (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)   # C_n held
+
+
 class SnamFsm:
     """Pure, deterministic: same inputs, same outputs."""
 
@@ -310,7 +313,7 @@ class SnamFsm:
     def conformed(self) -> bool:
         """In contact and square to the wall: the arm model's axis normals hold (wrench.py).
         Continuous mode: only once the held C_n is within ``CONFORMED_DEG`` of its axis."""
-        if self.state not in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING):
+        if self.state not in IN_CONTACT_STATES:
             return False
         if not self.continuous or self.cn is None:
             return True
@@ -602,7 +605,7 @@ class SnamFsm:
         self.yaw_rate_ff = 0.0
         yaw_des = self.yaw_adm.step(inp.yaw_rad, dt)
         rot = rot_body_to_world(inp.yaw_rad)
-        in_contact_state = self.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
+        in_contact_state = self.state in IN_CONTACT_STATES
         if self.last_xy is not None and in_contact_state:
             self.travel_m += float(np.linalg.norm(pos - self.last_xy))
             if self.first_contact_xy is not None:
@@ -638,7 +641,7 @@ class SnamFsm:
                                     f"no progress for {self.ms.stuck_time_s:g} s in contact",
                                     Event.NO_PROGRESS)
         if (self.ms.loop_closure_enabled and self.first_contact_xy is not None
-                and self.state in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)
+                and self.state in IN_CONTACT_STATES
                 and self.travel_m >= self.ms.loop_min_travel_m
                 and self.extent_m >= self.ms.loop_min_extent_m
                 and self._closed_at_m is None
@@ -646,7 +649,7 @@ class SnamFsm:
             self._closed_at_m = self.travel_m
         if self._closed_at_m is not None and self.state != State.DONE and (
                 self.travel_m >= self._closed_at_m + self.ms.loop_overlap_m
-                or self.state not in (State.TACTILE_TRAVERSAL, State.TACTILE_TURNING)):
+                or self.state not in IN_CONTACT_STATES):
             events.append(MissionEvent(EventKind.LOOP_CLOSED,
                                        f"loop closed after {self._closed_at_m:.2f} m in contact"
                                        + (f" (+{self.travel_m - self._closed_at_m:.2f} m "

@@ -192,11 +192,14 @@ def test_a_circle_that_closes_on_itself_away_from_its_first_contact_is_a_loop():
     # 1 m to the wall, then round a 1.5 x 1.5 m loop back to the point 1.2 m along
     m._circle_path = sampled([(0, 0), (1.2, 0), (1.5, 0), (1.5, 1.5), (0, 1.5), (0, 0.0),
                               (1.2, 0.0)])
+    m._circle_touching = [True] * len(m._circle_path)     # every sample in contact
     k = m._self_loop_at()
     assert k is not None and np.linalg.norm(m._circle_path[k] - (1.2, 0.0)) < 0.12
     m._circle_path = m._circle_path[:-40]         # on the way back, at (0, 0.5)
+    m._circle_touching = m._circle_touching[:-40]
     assert m._self_loop_at() is None
     m._circle_path = sampled([(0, 0), (3.0, 0.0), (1.0, 0.02)])     # out and back
+    m._circle_touching = [True] * len(m._circle_path)
     assert m._self_loop_at() is None
 
 
