@@ -384,8 +384,38 @@ class SnamFsm:
             return None
         return contact_normal_from_force(f, 0.5 * n)
 
+    def _guard_ahead(self, inp: FsmInput) -> bool:
+        """Continuous mode: a wall ahead as the arm springs feel it, a concave corner.
+
+        A guard pushed back against lambda (its contact normal within ``AHEAD_GUARD_DEG``
+        of -lambda) for ``AHEAD_S``, the touch having begun while the face still went on
+        under the leading guard. The force estimate alone misses it: wedged in a room's
+        corner the push along lambda hovered at 0.2-1.3 N, under f_0 (the carrot's bound
+        caps it), for 12 s, until the trailing guard's moment twisted the vehicle, the
+        face read as ended, and the wall ahead as the far side of a gap: a recovery that
+        skipped 0.3-0.4 m of both walls at every corner. The leading guard dropping into
+        a gap touches the far side only *after* the face ended under it: that stays a gap
+        (any other guard touching ahead is a wall across the front: a corner)."""
+        gc, gn = inp.guard_contact, inp.guard_normal_body
+        if gc is None or gn is None:
+            return False
+        ahead = [i for i in range(len(gc))
+                 if gc[i] and float(np.asarray(gn[i]) @ self.lam_b) < -self._ahead_cos]
+        if not ahead:
+            self._guard_ahead_s, self._ahead_on_face = 0.0, False
+            return False
+        if self._guard_ahead_s == 0.0:
+            # a gap takes the leading guard alone; a guard on the free side touching ahead
+            # is a wall across the whole front, even with the face read as ended
+            self._ahead_on_face = not self._past_end or any(
+                i != self._leading_guard() for i in ahead)
+        self._guard_ahead_s += inp.dt_s
+        return self._ahead_on_face and self._guard_ahead_s >= self.AHEAD_S
+
     TOUCH_S = 0.1
     AHEAD_S = 0.1
+    AHEAD_GUARD_DEG = 40.0         # a guard's normal this near -lambda: the wall ahead
+    _ahead_cos = math.cos(math.radians(AHEAD_GUARD_DEG))
     AHEAD_HIT = 1.25
     AHEAD_HIT_S = 0.25
     def _on_curve(self) -> bool:
@@ -782,12 +812,15 @@ class SnamFsm:
                 self._hit_s = self._hit_s + inp.dt_s if self._hit_s < self.AHEAD_HIT_S \
                     else None
             bounced = self._hit_s is not None and -float(f @ self.cn_b) < th.f_release_n
-            new_cn = self.lam if (self._ahead_s >= self.AHEAD_S or bounced) else None
+            wall_ahead = self._guard_ahead(inp)
+            new_cn = self.lam if (self._ahead_s >= self.AHEAD_S or bounced or wall_ahead) \
+                else None
         else:
             lam_axis = self.lam[1]
             new_cn = contact_normal_from_force(f, th.f_contact_n, lam_axis)
+            wall_ahead = False
         if (not self.thesis_turning and self._past_end and self._face_followed(pos)
-                and new_cn == self.lam):
+                and new_cn == self.lam and not wall_ahead):
             # the face ended under the leading guard and something is right ahead of it:
             # the guard has dropped into a gap narrower than the vehicle (the thesis'
             # drone stuck in a slot as wide as a guard). Hop over it.
@@ -900,6 +933,7 @@ class SnamFsm:
         self._past_end = False
         self._twist_s = 0.0
         self._hit_s = None
+        self._guard_ahead_s, self._ahead_on_face = 0.0, False
         self._face_start_xy: np.ndarray | None = None
         self.t_state = t
 

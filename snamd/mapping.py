@@ -225,6 +225,9 @@ class ContactMapper:
                     confirmed += [p for _, p in lst]
             self._pending = {}
             self._end_face(out, confirmed)
+            # those were the old face's: added to the new one as well, they put the old
+            # wall into the new face's line, which then never fitted and never cut a corner
+            confirmed = []
             self._face = face_id
             self._lam_w = lam_w
             self._line = _LineAcc(lam_w)

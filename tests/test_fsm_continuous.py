@@ -166,3 +166,66 @@ def test_a_guard_held_touching_is_a_first_contact_before_the_force_reaches_f0():
         assert d.step(f=(-0.1, 0.0), gc=gc).state == State.EXPLORATION
     for _ in range(20):
         assert d.step(f=f, gc=NONE).state == State.EXPLORATION
+
+
+# a wall on +X (C_n), lambda +Y: FL and FR on it, pushed back along -X
+ON_WALL = np.array([(-1.0, 0.0), (0.0, 0.0), (0.0, 0.0), (-1.0, 0.0)])
+
+
+def following(seconds: float = 1.0) -> Drive:
+    """Sliding along a wall on +X with both front guards on it, the arm springs reporting
+    their contact normals (FL, RL, RR, FR)."""
+    d = drive(yaw=0.0)
+    d.to_traversal(f=wall_force(d, unit(0.0), 2.0), gc=(True, False, False, True))
+    v = d.cfg.control.traverse_speed_m_s
+    for _ in range(int(seconds / DT)):
+        d.step(f=wall_force(d, unit(0.0), 1.3), gc=(True, False, False, True),
+               normals=ON_WALL, pos=d.move([0.0, v * DT]))
+    assert d.out.state == State.TACTILE_TRAVERSAL and d.out.contact_normal == "+X"
+    return d
+
+
+def test_a_guard_pushed_back_from_ahead_is_a_concave_corner_below_f0():
+    """Wedged in a corner the push along lambda stays under f_0 (the carrot's bound caps
+    it); the arm springs feel the wall ahead all the same: a guard on the free side (RL)
+    pushed back against lambda for AHEAD_S is a concave corner, with no force from ahead."""
+    d = following()
+    face = d.out.face_id
+    gc = (True, True, False, True)
+    normals = ON_WALL.copy()
+    normals[1] = -d.fsm.lam_b                    # RL pushed back along -lambda
+    f = wall_force(d, unit(0.0), 1.3)            # nothing from ahead in the force
+    out = None
+    for k in range(int(SnamFsm.AHEAD_S / DT) + 2):
+        out = d.step(f=f, gc=gc, normals=normals)
+        if k < int(SnamFsm.AHEAD_S / DT) - 1:
+            assert not out.corner and out.face_id == face       # not one tick of it
+        if out.corner:
+            break
+    assert out.corner and out.contact_normal == "+Y"
+    # the same guards without their normals (no arm model): the force says nothing
+    e = following()
+    for _ in range(20):
+        out = e.step(f=wall_force(e, unit(0.0), 1.3), gc=gc)
+        assert not out.corner and out.contact_normal == "+X"
+
+
+def test_the_leading_guard_touching_ahead_after_the_face_ended_is_not_a_corner():
+    """The face ended under the leading guard (FL gone, FR on it): FL touching something
+    ahead now is the far side of a gap it dropped into, not a corner; RL touching ahead
+    is a wall across the whole front, a corner even with the face read as ended."""
+    for guard, corner in ((0, False), (1, True)):
+        d = following(2.0)
+        for _ in range(6):
+            d.step(f=wall_force(d, unit(0.0), 1.0), gc=(False, False, False, True),
+                   normals=ON_WALL, pos=d.move([0.0, 0.0024]))
+        assert d.fsm._past_end
+        gc = [False, False, False, True]
+        gc[guard] = True
+        normals = ON_WALL.copy()
+        normals[guard] = -d.fsm.lam_b
+        seen = False
+        for _ in range(int(SnamFsm.AHEAD_S / DT) + 3):
+            out = d.step(f=wall_force(d, unit(0.0), 1.0), gc=tuple(gc), normals=normals)
+            seen |= out.corner
+        assert seen == corner, guard

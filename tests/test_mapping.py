@@ -407,3 +407,32 @@ def test_block_mapper_is_deterministic_for_a_seed():
     pa = np.vstack(_box_corner(BlockMapper(GEOM, _small_cfg(), seed=5)))
     pb = np.vstack(_box_corner(BlockMapper(GEOM, _small_cfg(), seed=5)))
     assert pa.tobytes() == pb.tobytes()
+
+
+def test_a_concave_corner_leaves_the_old_walls_points_out_of_the_new_face():
+    """A room's corner: wall A is x = 1.0 (C_n +X, lambda +Y), wall B is y = 0.5 ahead. At
+    the corner the old face's unconfirmed points go to the old face, once: the new face's
+    line is wall B's alone, so it fits, and the old face's tail is cut at the corner."""
+    m = ContactMapper(GEOM, MappingConfig())
+    x_a, y_b = 1.0, 0.5
+    out = [_feed_fl(m, (x_a, y), 0.0, 1) for y in np.arange(0.0, y_b - 0.02, 0.002)]
+    assert m._pending                      # the last CONFIRM_M of the face, unconfirmed
+    # the corner: C_n +Y (wall B), lambda -X; FL slides along wall B
+    yaw = 0.0
+    rim_b = GEOM.guard_centres_body_m()[0] + [0.0, GEOM.guard_radius_m]
+    for k, x in enumerate(np.arange(x_a - 0.02, x_a - 0.4, -0.002)):
+        pos = np.array([*(np.array([x, y_b]) - rim_b), 0.7])
+        gf, gn = np.zeros((4, 2)), np.zeros((4, 2))
+        gf[0], gn[0] = (0.0, -1.2), (0.0, -1.0)
+        out.append(m.update(pos_enu_m=pos, yaw_rad=yaw, f_body_n=gf.sum(axis=0),
+                            guard_f_body_n=gf, bend_rad=None,
+                            contact_normal_body=AXES["+Y"], corner=k == 0,
+                            prev_contact_normal_body=AXES["+X"], move_dir_body=AXES["-X"],
+                            face_id=2, guard_normal_body=gn))
+        if k == 0:
+            assert all(abs(p[1] - y_b) < 1e-9 for p in m._face_pts)
+    assert m._face_pts and all(abs(p[1] - y_b) < 1e-9 for p in m._face_pts)
+    assert m._prev is None                 # the corner was cut: wall B's line was known
+    pts = np.vstack(out + [m.flush()])
+    d = np.minimum(np.abs(pts[:, 0] - x_a), np.abs(pts[:, 1] - y_b))
+    assert np.all(d <= 0.005)
