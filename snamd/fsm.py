@@ -395,7 +395,10 @@ class SnamFsm:
         face read as ended, and the wall ahead as the far side of a gap: a recovery that
         skipped 0.3-0.4 m of both walls at every corner. The leading guard dropping into
         a gap touches the far side only *after* the face ended under it: that stays a gap
-        (any other guard touching ahead is a wall across the front: a corner)."""
+        (any other guard touching ahead is a wall across the front: a corner). The caller
+        also asks for a face followed ``GOOD_FACE_M``: a corner is reached along a face,
+        and just back on a wall after a recovery the arms' normals once made five corners
+        in 0.5 s, spinning the vehicle off a pillar and mapping 0.8 m of free air."""
         gc, gn = inp.guard_contact, inp.guard_normal_body
         if gc is None or gn is None:
             return False
@@ -812,7 +815,7 @@ class SnamFsm:
                 self._hit_s = self._hit_s + inp.dt_s if self._hit_s < self.AHEAD_HIT_S \
                     else None
             bounced = self._hit_s is not None and -float(f @ self.cn_b) < th.f_release_n
-            wall_ahead = self._guard_ahead(inp)
+            wall_ahead = self._guard_ahead(inp) and self._face_followed(pos)
             new_cn = self.lam if (self._ahead_s >= self.AHEAD_S or bounced or wall_ahead) \
                 else None
         else:

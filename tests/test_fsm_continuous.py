@@ -172,7 +172,7 @@ def test_a_guard_held_touching_is_a_first_contact_before_the_force_reaches_f0():
 ON_WALL = np.array([(-1.0, 0.0), (0.0, 0.0), (0.0, 0.0), (-1.0, 0.0)])
 
 
-def following(seconds: float = 1.0) -> Drive:
+def following(seconds: float = 3.0) -> Drive:
     """Sliding along a wall on +X with both front guards on it, the arm springs reporting
     their contact normals (FL, RL, RR, FR)."""
     d = drive(yaw=0.0)
@@ -203,6 +203,12 @@ def test_a_guard_pushed_back_from_ahead_is_a_concave_corner_below_f0():
         if out.corner:
             break
     assert out.corner and out.contact_normal == "+Y"
+    # just on a wall, its face not yet followed GOOD_FACE_M: not yet a corner
+    g = drive(yaw=0.0)
+    g.to_traversal(f=wall_force(g, unit(0.0), 2.0), gc=(True, False, False, True))
+    for _ in range(20):
+        out = g.step(f=wall_force(g, unit(0.0), 1.3), gc=gc, normals=normals)
+        assert not out.corner and out.contact_normal == "+X"
     # the same guards without their normals (no arm model): the force says nothing
     e = following()
     for _ in range(20):
@@ -215,7 +221,7 @@ def test_the_leading_guard_touching_ahead_after_the_face_ended_is_not_a_corner()
     ahead now is the far side of a gap it dropped into, not a corner; RL touching ahead
     is a wall across the whole front, a corner even with the face read as ended."""
     for guard, corner in ((0, False), (1, True)):
-        d = following(2.0)
+        d = following()
         for _ in range(6):
             d.step(f=wall_force(d, unit(0.0), 1.0), gc=(False, False, False, True),
                    normals=ON_WALL, pos=d.move([0.0, 0.0024]))
