@@ -395,25 +395,25 @@ class SnamFsm:
         face read as ended, and the wall ahead as the far side of a gap: a recovery that
         skipped 0.3-0.4 m of both walls at every corner. The leading guard dropping into
         a gap touches the far side only *after* the face ended under it: that stays a gap
-        (any other guard touching ahead is a wall across the front: a corner). The caller
-        also asks for a face followed ``GOOD_FACE_M``: a corner is reached along a face,
-        and just back on a wall after a recovery the arms' normals once made five corners
-        in 0.5 s, spinning the vehicle off a pillar and mapping 0.8 m of free air."""
+        (any other guard touching ahead is a wall across the front: a corner). And only on
+        a face followed ``GOOD_FACE_M``: a corner is reached along a face, and just back on
+        a wall after a recovery the arms' normals once made five corners in 0.5 s, spinning
+        the vehicle off a pillar and mapping 0.8 m of free air."""
         gc, gn = inp.guard_contact, inp.guard_normal_body
         if gc is None or gn is None:
             return False
         ahead = [i for i in range(len(gc))
-                 if gc[i] and float(np.asarray(gn[i]) @ self.lam_b) < -self._ahead_cos]
+                 if gc[i] and float(gn[i] @ self.lam_b) < -self._ahead_cos]
         if not ahead:
             self._guard_ahead_s, self._ahead_on_face = 0.0, False
             return False
         if self._guard_ahead_s == 0.0:
             # a gap takes the leading guard alone; a guard on the free side touching ahead
             # is a wall across the whole front, even with the face read as ended
-            self._ahead_on_face = not self._past_end or any(
-                i != self._leading_guard() for i in ahead)
+            self._ahead_on_face = not self._past_end or ahead != [self._leading_guard()]
         self._guard_ahead_s += inp.dt_s
-        return self._ahead_on_face and self._guard_ahead_s >= self.AHEAD_S
+        return self._ahead_on_face and self._guard_ahead_s >= self.AHEAD_S \
+            and self._face_followed(inp.pos_xy_m)
 
     TOUCH_S = 0.1
     AHEAD_S = 0.1
@@ -815,7 +815,7 @@ class SnamFsm:
                 self._hit_s = self._hit_s + inp.dt_s if self._hit_s < self.AHEAD_HIT_S \
                     else None
             bounced = self._hit_s is not None and -float(f @ self.cn_b) < th.f_release_n
-            wall_ahead = self._guard_ahead(inp) and self._face_followed(pos)
+            wall_ahead = self._guard_ahead(inp)
             new_cn = self.lam if (self._ahead_s >= self.AHEAD_S or bounced or wall_ahead) \
                 else None
         else:
