@@ -4,8 +4,10 @@
 physics; ``backend="hil"``: our physics behind ``simulator_mavlink``), runs
 ``snamd run`` in sim mode on PX4's companion port (the daemon arms once PX4 is ready, takes
 off, enters OFFBOARD and flies the mission), waits for the daemon to end, then stops PX4.
-Neither has walls or an arm feed yet: the mission is the empty world's (``arms.source: none``,
-the force estimate from PX4's own odometry), flown until ``max_time_s``.
+SIH has no walls and no arms: its mission is the empty world's (``arms.source: none``, the
+force estimate from PX4's own odometry). Over HIL the world's walls push on the guards and
+the arms' angles reach the daemon on their UDP feed (``arms.source: udp``), as in the
+lock-step simulator. Either is flown until ``max_time_s``.
 
 :func:`free_air_force` reads the daemon's trajectory.csv: the magnitude of the filtered
 force estimate while nothing can be touched, against f_0 (``thresholds.f_contact_n``).
@@ -45,9 +47,10 @@ CONTACT_STATES = (State.TACTILE_TURNING.name, State.TACTILE_TRAVERSAL.name, Stat
 
 
 def px4_daemon_config(companion_url: str, *, max_time_s: float,
-                      user: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The daemon's config for a PX4 SIH flight: sim mode on PX4's companion link, no arm
-    feed, the mission bounded in time."""
+                      user: dict[str, Any] | None = None,
+                      arm_feed: tuple[str, int] | None = None) -> dict[str, Any]:
+    """The daemon's config for a PX4 flight: sim mode on PX4's companion link, the arms
+    read from ``arm_feed`` (none without one), the mission bounded in time."""
     data = dict(user or {})
     d = dict(data.get("daemon") or {})
     d.setdefault("odom_timeout_s", ODOM_TIMEOUT_S)
@@ -55,7 +58,8 @@ def px4_daemon_config(companion_url: str, *, max_time_s: float,
     d.setdefault("local_position_timeout_s", 120.0)    # EKF2 aligns ~35 s after boot
     d.update({"mode": "sim", "connection": companion_url, "time_scale": 1.0})
     data["daemon"] = d
-    data["arms"] = {"source": "none"}
+    data["arms"] = ({"source": "none"} if arm_feed is None else
+                    {"source": "udp", "udp_host": arm_feed[0], "udp_port": arm_feed[1]})
     m = dict(data.get("mission") or {})
     m["max_time_s"] = float(max_time_s)
     data["mission"] = m
@@ -84,12 +88,14 @@ def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if backend == "hil":
-        hil = HilRun(build, real_time=True,
-                     world=load_world(world) if world else None).start()
+        hil = HilRun(build, real_time=True, world=load_world(world) if world else None,
+                     arm_feed=True).start()
         px4, stop_px4 = hil.px4, hil.stop
+        arm_feed = hil.arm_feed_addr
     elif backend == "sih" and world is None:
         px4 = Px4Sitl(build).start()
         stop_px4 = px4.stop
+        arm_feed = None
     else:
         raise ValueError(f"backend {backend!r}: 'sih' (no world) or 'hil'")
     dm = None
@@ -97,7 +103,8 @@ def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.
     ready = None
     try:
         px4.wait_for(STARTUP_DONE, 60.0)
-        cfg = px4_daemon_config(px4.companion_url, max_time_s=max_time_s, user=user_config)
+        cfg = px4_daemon_config(px4.companion_url, max_time_s=max_time_s, user=user_config,
+                                arm_feed=arm_feed)
         cfg_path = out / "daemon.yaml"
         cfg_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
         env = dict(os.environ, PYTHONUNBUFFERED="1")
