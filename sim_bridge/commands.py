@@ -201,6 +201,9 @@ def add_demo_command(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--px4", default=None, metavar="BUILD_DIR",
                    help="PX4 px4_sitl_default build (default $SNAMD_PX4, else "
                         "~/.cache/snamd/px4/build/px4_sitl_default)")
+    d.add_argument("--px4-position", choices=("vision", "gps"), default="vision",
+                   help="with --autopilot px4, what EKF2 fuses: vision = motion capture as "
+                        "external vision at 100 Hz (the thesis' lab), gps = HIL_GPS")
     d.set_defaults(func=cmd_demo)
 
 

@@ -79,17 +79,19 @@ class FlightResult:
 def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.0,
         timeout_s: float = 300.0, user_config: dict[str, Any] | None = None,
         quiet: bool = True, world: str | None = None,
-        stop: threading.Event | None = None) -> FlightResult:
+        stop: threading.Event | None = None, position: str = "vision") -> FlightResult:
     """PX4 + ``snamd run``; PX4 (and our HIL physics) stopped whatever happens.
 
     ``backend``: "sih" (PX4's own physics) or "hil" (sim_bridge.px4.hil's, in real time,
-    with ``world``'s obstacles against the guards). ``stop`` set: SIGTERM to the daemon
-    (it holds and writes its files), then PX4 is stopped."""
+    with ``world``'s obstacles against the guards; ``position``: what EKF2 fuses, "vision"
+    (motion capture as external vision) or "gps", :data:`sim_bridge.px4.hil.POSITION_SOURCES`).
+    ``stop`` set: SIGTERM to the daemon (it holds and writes its files), then PX4 is
+    stopped."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if backend == "hil":
         hil = HilRun(build, real_time=True, world=load_world(world) if world else None,
-                     arm_feed=True).start()
+                     arm_feed=True, position=position).start()
         px4, stop_px4 = hil.px4, hil.stop
         arm_feed = hil.arm_feed_addr
     elif backend == "sih" and world is None:
@@ -169,7 +171,8 @@ def free_air_force(trajectory_csv: Path, *,
 
 def run_px4_demo(world: str, out: Path, *, build: str | None = None,
                  max_time_s: float | None = None, user_config: dict[str, Any] | None = None,
-                 quiet: bool = False, stop: threading.Event | None = None) -> dict[str, Any]:
+                 quiet: bool = False, stop: threading.Event | None = None,
+                 position: str = "vision") -> dict[str, Any]:
     """``snamd demo --autopilot px4``: the world flown by real PX4 over our HIL physics;
     ground-truth metrics into metrics.json (the daemon's own under "daemon"), map.png.
     RuntimeError (one line) without a PX4 build or when the daemon failed."""
@@ -189,7 +192,7 @@ def run_px4_demo(world: str, out: Path, *, build: str | None = None,
     t0 = time.monotonic()
     r = fly(px4_build, out, backend="hil", world=world, max_time_s=max_time_s or 600.0,
             timeout_s=(max_time_s or 600.0) + 240.0, user_config=user_config, quiet=quiet,
-            stop=stop)
+            stop=stop, position=position)
     try:
         dm = json.loads((r.out / "metrics.json").read_text())
     except (OSError, ValueError) as e:
@@ -209,6 +212,7 @@ def run_px4_demo(world: str, out: Path, *, build: str | None = None,
         end_reason=EndReason(end) if end else None, profile=dm.get("profile"),
         world_name=w.name, traj_xy_m=traj.xy, free_radius_m=free_radius_m(VehicleConfig()),
         extra={"source": "demo", "autopilot": "px4", "px4_build": str(px4_build),
+               "px4_position": position,
                "px4_ready_s": r.px4_ready_s, "wall_time_s": time.monotonic() - t0,
                "daemon": {k: v for k, v in dm.items() if k != "config"},
                "config": dm.get("config")})
@@ -230,10 +234,12 @@ def cmd_demo_px4(args, out: Path, stop) -> int:
     user = read_config_mapping(args.config) if args.config else {}
     if args.profile:
         user["profile"] = args.profile
-    print(f"snamd demo: world {args.world}, PX4 SITL over HIL -> {out}/", flush=True)
+    print(f"snamd demo: world {args.world}, PX4 SITL over HIL, position from "
+          f"{args.px4_position} -> {out}/", flush=True)
     try:
         metrics = run_px4_demo(args.world, out, build=args.px4, max_time_s=args.max_time,
-                               user_config=user, quiet=args.quiet, stop=stop.event)
+                               user_config=user, quiet=args.quiet, stop=stop.event,
+                               position=args.px4_position)
     except (RuntimeError, OSError, ValueError) as e:
         return fail(f"demo failed: {e}", 1)
     print(format_summary_table(metrics))

@@ -41,6 +41,8 @@ from snamd.config import VehicleConfig
 from snamd.frames import yaw_pi_from_quat
 from snamd.vehicle import VehicleGeometry
 
+from .launcher import COMPANION_PARAMS, STARTUP_DONE, Px4Sitl
+
 G_M_S2 = 9.80665
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0   # PX4 SITL's home
 # Earth's field there (WMM, about): 0.48 gauss, declination 3 deg, inclination 63.5 deg
@@ -49,6 +51,8 @@ EARTH_RADIUS_M = 6_371_000.0
 STEP_US = 4000                  # 250 Hz
 SUBSTEPS = 2                    # physics at 2 ms: the guards' contact and the arms' springs
 GPS_EVERY = 25                  # 10 Hz
+VISION_PERIOD_S = 0.01          # motion capture as external vision at 100 Hz (the thesis')
+POSITION_SOURCES = ("gps", "vision")
 ARM_FEED_PORT = 14660           # + PX4's instance number
 # HIL_SENSOR.fields_updated: accel 0x7, gyro 0x38, mag 0x1C0, baro (abs, alt, temp) 0x1A00
 FIELDS_IMU = 0x7 | 0x38
@@ -368,6 +372,8 @@ class SensorNoise:
     mag_gauss: float = 0.001
     baro_hpa: float = 0.005
     gps_m: float = 0.01
+    vision_m: float = 0.0005            # motion capture: sub-millimetre, per axis
+    vision_rad: float = 0.002           # and about 0.1 deg per axis
 
 
 class ArmFeed:
@@ -405,6 +411,44 @@ class ArmFeed:
 
     def close(self) -> None:
         self.sock.close()
+
+
+def vision_odometry_msg(s: QuadState, t_us: int, rng: np.random.Generator,
+                        noise: SensorNoise) -> mavlink2.MAVLink_odometry_message:
+    """Motion capture as PX4 takes external vision: ODOMETRY, pose only (velocity NaN),
+    local NED, estimator type VISION (``simulator_mavlink`` publishes it as
+    vehicle_visual_odometry, which EKF2 fuses under EKF2_EV_CTRL), its variances given."""
+    pos = s.pos_ned_m + rng.normal(0.0, noise.vision_m, 3)
+    half = 0.5 * rng.normal(0.0, noise.vision_rad, 3)
+    dq = np.array([1.0, *half])
+    w1, x1, y1, z1 = s.q_frd_to_ned
+    w2, x2, y2, z2 = dq / np.linalg.norm(dq)
+    q = np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                  w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    cov = [math.nan] * 21
+    for i, var in zip((0, 6, 11, 15, 18, 20), (noise.vision_m ** 2,) * 3
+                      + (noise.vision_rad ** 2,) * 3, strict=True):
+        cov[i] = var
+    nan = math.nan
+    return mavlink2.MAVLink_odometry_message(
+        t_us, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD, *pos, q.tolist(),
+        nan, nan, nan, nan, nan, nan, cov, [nan] * 21, 0, mavlink2.MAV_ESTIMATOR_TYPE_VISION,
+        100)
+
+
+def position_params(source: str) -> dict[str, float | int]:
+    """EKF2's parameters for where position comes from. ``gps``: PX4's defaults (HIL_GPS).
+    ``vision``: motion capture as external vision, the thesis' set-up: position, height
+    and yaw from it (EKF2_EV_CTRL 11: no velocity in the message), its variances taken
+    (EKF2_EV_NOISE_MD 0) with the smallest lower bounds PX4 allows, no GNSS, no
+    magnetometer (the external yaw replaces it), height referenced to vision."""
+    if source == "gps":
+        return {}
+    if source != "vision":
+        raise ValueError(f"position source {source!r}: one of {POSITION_SOURCES}")
+    return {"EKF2_EV_CTRL": 11, "EKF2_EV_NOISE_MD": 0, "EKF2_EVP_NOISE": 0.01,
+            "EKF2_EVA_NOISE": 0.05, "EKF2_EV_DELAY": 0.0, "EKF2_GPS_CTRL": 0,
+            "EKF2_HGT_REF": 3, "EKF2_MAG_TYPE": 5}
 
 
 def pressure_hpa(alt_msl_m: float) -> float:
@@ -470,8 +514,12 @@ class HilSimulator:
     def __init__(self, port: int, *, model: QuadModel | None = None, real_time: bool = False,
                  seed: int = 0, noise: SensorNoise | None = None,
                  contact: WallContact | None = None,
-                 arm_feed: tuple[str, int] | None = None):
+                 arm_feed: tuple[str, int] | None = None, position: str = "gps"):
+        if position not in POSITION_SOURCES:
+            raise ValueError(f"position source {position!r}: one of {POSITION_SOURCES}")
         self.port = port
+        self.position = position
+        self._next_vision_s = 0.0
         self.model = model or QuadModel()
         self.real_time = real_time
         self.rng = np.random.default_rng(seed)
@@ -538,8 +586,11 @@ class HilSimulator:
             k = self.stats.steps
             t_us = (k + 1) * STEP_US
             self._mav.send(hil_sensor_msg(self.state, t_us, self.rng, self.noise))
-            if k % GPS_EVERY == 0:
+            if self.position == "gps" and k % GPS_EVERY == 0:
                 self._mav.send(hil_gps_msg(self.state, t_us, self.rng, self.noise))
+            if self.position == "vision" and self.state.t_s + 1e-9 >= self._next_vision_s:
+                self._next_vision_s += VISION_PERIOD_S
+                self._mav.send(vision_odometry_msg(self.state, t_us, self.rng, self.noise))
             # lockstep: PX4 answers each step once its modules have run it; before its
             # outputs start (boot), a short wait keeps the boot near real time
             self._receive(1.0 if self.stats.controls else STEP_US * 1e-6)
@@ -577,11 +628,12 @@ class HilRun:
 
     def __init__(self, build, *, model: QuadModel | None = None, real_time: bool = True,
                  max_sim_s: float = 3600.0, seed: int = 0, world=None,
-                 arm_feed: bool = False):
-        from .launcher import COMPANION_PARAMS, Px4Sitl
+                 arm_feed: bool = False, position: str = "gps"):
         self.model = model or QuadModel()
         self.px4 = Px4Sitl(build, airframe=10016, simulator=None, model=None,
-                           params={**COMPANION_PARAMS, **self.model.px4_params()})
+                           params={**COMPANION_PARAMS, **self.model.px4_params(),
+                                   **position_params(position)})
+        self.position = position
         self.real_time = real_time
         self.max_sim_s = max_sim_s
         self.seed = seed
@@ -598,14 +650,36 @@ class HilRun:
         try:
             self.sim = HilSimulator(4560 + self.px4.instance, model=self.model,
                                     real_time=self.real_time, seed=self.seed,
-                                    contact=self.contact, arm_feed=self.arm_feed_addr)
+                                    contact=self.contact, arm_feed=self.arm_feed_addr,
+                                    position=self.position)
         except BaseException:
             self.px4.stop()
             raise
         self._thread = threading.Thread(target=self._run, daemon=True,
                                         name=f"hil-{self.px4.instance}")
         self._thread.start()
+        if self.position == "vision":
+            threading.Thread(target=self._set_origin, daemon=True,
+                             name=f"hil-{self.px4.instance}-origin").start()
         return self
+
+    def _set_origin(self) -> None:
+        """Motion capture gives a local position only; PX4's Hold and take-off modes ask
+        for a global one, so arming is refused ("system" health) until EKF2 has an origin.
+        As a mocap bridge sends SET_GPS_GLOBAL_ORIGIN, we set it once PX4 has started.
+        Its altitude is 0: EKF2 (ekf_helper.cpp, setEkfGlobalOrigin) resets its height by
+        the change of the origin's altitude, from 0 before any was set, so an origin at
+        488 m put the local z at +487 m; the AMSL altitude PX4 reports is then the height
+        above the start, which nothing here reads."""
+        try:
+            self.px4.wait_for(STARTUP_DONE, 60.0)
+            rc, text = self.px4.command("commander", "set_ekf_origin", str(HOME_LAT_DEG),
+                                        str(HOME_LON_DEG), "0")
+            if rc != 0:
+                raise RuntimeError(f"commander set_ekf_origin: exit {rc}: {text}")
+        except BaseException as e:      # reported by stop()
+            if not self._stop.is_set():
+                self.error = e
 
     @property
     def arm_feed_addr(self) -> tuple[str, int] | None:

@@ -245,6 +245,15 @@ class Px4Sitl:
                                        f"{self.tail()}")
                 self._cond.wait(min(left, 0.5))
 
+    def command(self, module: str, *args: str, timeout_s: float = 20.0) -> tuple[int, str]:
+        """One command to the running PX4's console (``bin/px4-<module> --instance N
+        args``, as typed in its shell): (exit code, its output)."""
+        assert self.instance is not None
+        r = subprocess.run([str(self.build / "bin" / f"px4-{module}"), "--instance",
+                            str(self.instance), *args], cwd=self.build / "bin",
+                           capture_output=True, text=True, timeout=timeout_s, check=False)
+        return r.returncode, (r.stdout + r.stderr).strip()
+
     def tail(self, n: int = 3) -> str:
         return " | ".join(line.strip() for line in self.log_lines[-n:])
 
