@@ -9,6 +9,7 @@ takes 1-2 minutes of wall time. One PX4 at a time, each on an instance number of
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import math
 import os
@@ -20,14 +21,19 @@ import pytest
 from sim_bridge.px4.flight import fly, free_air_force
 from sim_bridge.px4.hil import (
     G_M_S2,
+    PX4_ROTOR_ARM,
+    ArmFeed,
     HilRun,
     QuadModel,
     QuadState,
     SensorNoise,
     WallContact,
     contact_wrench,
+    guard_forces,
     hil_sensor_msg,
+    position_params,
     step,
+    vision_odometry_msg,
 )
 from sim_bridge.px4.launcher import (
     READY_FOR_TAKEOFF,
@@ -233,6 +239,125 @@ def test_wall_contact_pushes_the_guards_back_and_friction_opposes_sliding():
     assert m[2] == pytest.approx(0.0, abs=1e-9)            # symmetric: no yaw moment
     f, m = contact_wrench(c, _facing_east(0.789, vel_ned=(0.1, 0.0, 0.0)))   # sliding north
     assert f[0] == pytest.approx(-0.2 * abs(f[1]), rel=1e-6)
+
+
+def _pressed_on_the_west_face(yaw_off_deg: float = 0.0) -> QuadState:
+    """Facing east, the front guards 1 mm into box's west face (x = 1.0 m)."""
+    h = math.radians(90.0 + yaw_off_deg) / 2
+    return QuadState(pos_ned_m=np.array([0.0, 0.786, -1.0]),
+                     q_frd_to_ned=np.array([math.cos(h), 0.0, 0.0, math.sin(h)]),
+                     motor_u=np.full(4, QuadModel().hover_u))
+
+
+def test_a_guard_pressed_on_a_wall_bends_its_arm_until_the_spring_holds_its_moment():
+    """Pushed square onto box's west face with 1.25 N: the wall holds the push on the two
+    front guards, each arm bent until k theta = (guard - hinge) x F; a wall ahead pushes
+    the front guards back, so the front-left arm (45 deg) bends CCW, the front-right
+    (315 deg) as much CW, the rear arms stay straight. The bent arms move the front rotors
+back (a pitching moment PX4 would hold), so the attitude is held level here."""
+    m = QuadModel()
+    c = WallContact.for_world(load_world("box"), m.vehicle)
+    s = _pressed_on_the_west_face()
+    push = np.array([0.0, 1.25, 0.0])                      # east, NED
+    level = s
+    for _ in range(3000):                                  # 6 s, held level (no PX4 here)
+        s = step(m, s, np.full(4, m.hover_u), 0.002, c, push_ned_n=push)
+        s = dataclasses.replace(s, q_frd_to_ned=level.q_frd_to_ned,
+                                rates_frd_rad_s=level.rates_frd_rad_s)
+    f, hinges, guards = guard_forces(c, s)
+    assert f.sum(axis=0) == pytest.approx([-1.25, 0.0], abs=0.01)         # ENU: west
+    moment = (guards[:, 0] - hinges[:, 0]) * f[:, 1] - (guards[:, 1] - hinges[:, 1]) * f[:, 0]
+    k = m.vehicle.arm_stiffness_nm_rad
+    assert k * s.arm_bend_rad == pytest.approx(moment, abs=1e-4)
+    assert s.arm_bend_rad[0] > math.radians(1.0)
+    assert s.arm_bend_rad[3] == pytest.approx(-s.arm_bend_rad[0], abs=1e-6)
+    assert s.arm_bend_rad[[1, 2]] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_an_arm_stops_at_its_limit():
+    m = QuadModel()
+    s = dataclasses.replace(_hover_state(), arm_bend_rad=np.radians([40.0, 0, 0, 0]))
+    for _ in range(200):
+        s = step(m, s, np.full(4, m.hover_u), 0.002)
+    assert abs(s.arm_bend_rad[0]) < math.radians(m.vehicle.arm_range_deg)  # sprung back
+
+
+def test_the_arms_lag_a_yaw_acceleration():
+    """The arms' inertia rides on springs: yawing the body from rest bends them backwards
+    (KM > 0 rotors 0 and 1 turn the nose right, clockwise seen from above: the arms bend
+    CCW relative to the body), the same on all four."""
+    m = QuadModel()
+    h = m.hover_u
+    u = np.array([h + .1, h + .1, h - .1, h - .1])
+    s = dataclasses.replace(_hover_state(), motor_u=u)
+    for _ in range(20):
+        s = step(m, s, u, 0.002)
+    assert s.rates_frd_rad_s[2] > 0.0
+    assert np.all(s.arm_bend_rad > 0.0)
+    assert np.ptp(s.arm_bend_rad) < 1e-3 * abs(s.arm_bend_rad).max() + 1e-12
+
+
+def test_rotors_sit_on_the_guards_and_px4_is_told_where():
+    m = QuadModel()
+    p = m.px4_params()
+    xy = m.rotor_xy_frd_m()
+    centres = m.geometry.guard_centres_body_m()
+    for i, arm in enumerate(PX4_ROTOR_ARM):
+        assert (p[f"CA_ROTOR{i}_PX"], p[f"CA_ROTOR{i}_PY"]) == pytest.approx(xy[i], abs=1e-4)
+        assert xy[i] == pytest.approx([centres[arm, 0], -centres[arm, 1]])    # FLU -> FRD
+    assert xy[0][0] > 0 and xy[0][1] > 0 and xy[1][0] < 0 and xy[1][1] < 0   # FR, RL
+    assert p["CA_ROTOR0_KM"] > 0 and p["CA_ROTOR2_KM"] < 0
+    bent = m.rotor_xy_frd_m(np.radians([10.0, 0, 0, 0]))                    # arm 0: FL
+    moved = np.flatnonzero(np.hypot(*(bent - xy).T) > 1e-9)
+    assert list(moved) == [PX4_ROTOR_ARM.index(0)]
+
+
+@pytest.mark.parametrize("family", ["rectangle", "polygon", "round", "concave", "room"])
+def test_the_contacts_surface_distance_is_the_worlds(family):
+    from sim_bridge.worldgen import generate_world
+    w = generate_world(family, 3).world()
+    c = WallContact.for_world(w)
+    pts = np.random.default_rng(1).uniform(-4.0, 8.0, (500, 2))
+    assert c.surface_distance_m(pts) == pytest.approx(w.surface_distance_m(pts), abs=1e-12)
+
+
+def test_vision_odometry_is_motion_capture_as_px4_takes_it():
+    from pymavlink.dialects.v20 import common as mavlink2
+    s = _pressed_on_the_west_face(20.0)
+    msg = vision_odometry_msg(s, 8000, np.random.default_rng(0), SensorNoise())
+    assert msg.frame_id == mavlink2.MAV_FRAME_LOCAL_NED
+    assert msg.estimator_type == mavlink2.MAV_ESTIMATOR_TYPE_VISION
+    assert (msg.x, msg.y, msg.z) == pytest.approx(s.pos_ned_m, abs=0.003)
+    q = np.array(msg.q)
+    assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-6)
+    assert abs(float(q @ s.q_frd_to_ned)) == pytest.approx(1.0, abs=1e-4)
+    assert math.isnan(msg.vx) and msg.pose_covariance[0] == pytest.approx(0.0005 ** 2)
+    assert position_params("gps") == {}
+    assert position_params("vision")["EKF2_GPS_CTRL"] == 0
+    with pytest.raises(ValueError, match="position source"):
+        position_params("lidar")
+
+
+def test_the_arm_feed_sends_bend_plus_bias_at_its_rate():
+    import socket
+
+    from snamd.arm_packet import decode_arm_packet
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(1.0)
+    feed = ArmFeed(rx.getsockname(), 4, np.random.default_rng(0))
+    try:
+        bend = np.radians([3.0, -2.0, 0.0, 1.0])
+        for k in range(6):                                 # 24 ms of 4 ms steps at 100 Hz
+            feed.poll(QuadState(t_s=0.004 * k, arm_bend_rad=bend))
+        pkts = [decode_arm_packet(rx.recv(64)) for _ in range(3)]
+        assert [p.seq for p in pkts] == [0, 1, 2]
+        assert [p.t_s for p in pkts] == pytest.approx([0.0, 0.012, 0.020])
+        err = np.array(pkts[1].angle_rad) - bend - feed.bias_rad
+        assert np.all(np.abs(err) < 5 * feed.sigma_rad)
+    finally:
+        feed.close()
+        rx.close()
 
 
 def test_px4_flies_the_tactile_box_mission_on_our_physics(px4_build, tmp_path):

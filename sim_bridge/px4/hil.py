@@ -192,11 +192,13 @@ def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def step(model: QuadModel, s: QuadState, u_cmd: np.ndarray, dt: float,
-         contact: WallContact | None = None) -> QuadState:
+         contact: WallContact | None = None,
+         push_ned_n: np.ndarray | None = None) -> QuadState:
     """One physics step (semi-implicit Euler, dt <= 2 ms with contact); the ground is
     z_ned = 0. ``contact``: the world's obstacles against the guards
     (:func:`guard_forces`): each guard's force goes to the body through its hinge, its
-    moment about the hinge into the arm's spring, the spring's moment into the body."""
+    moment about the hinge into the arm's spring, the spring's moment into the body.
+    ``push_ned_n``: any other external force on the centre of gravity (a test's push)."""
     u_cmd = np.clip(np.asarray(u_cmd, float), 0.0, 1.0)
     u = s.motor_u + (u_cmd - s.motor_u) * min(1.0, dt / model.motor_tau_s)
     thrust = model.thrust_max_n * u
@@ -207,6 +209,8 @@ def step(model: QuadModel, s: QuadState, u_cmd: np.ndarray, dt: float,
     r = rotmat(s.q_frd_to_ned)
     f_ned = r @ np.array([0.0, 0.0, -thrust.sum()]) + np.array([0, 0, model.mass_kg * G_M_S2])
     f_ned -= model.drag_n_s_m * s.vel_ned_m_s
+    if push_ned_n is not None:
+        f_ned = f_ned + push_ned_n
     veh = model.vehicle
     theta, theta_dot = s.arm_bend_rad, s.arm_rate_rad_s
     lim = math.radians(veh.arm_range_deg)
@@ -217,7 +221,7 @@ def step(model: QuadModel, s: QuadState, u_cmd: np.ndarray, dt: float,
     tau_arm_up = -spring_up                     # on each arm about its hinge (up)
     yaw_up = float(spring_up.sum())             # the springs' reaction on the body
     if contact is not None:
-        f_enu, hinge_enu, guard_enu = guard_forces(contact, s, centres)
+        f_enu, hinge_enu, guard_enu = guard_forces(contact, s, centres, dt=dt)
         f_ned += np.array([f_enu[:, 1].sum(), f_enu[:, 0].sum(), 0.0])
         yaw_up += float(_cross2(hinge_enu, f_enu).sum())
         tau_arm_up = tau_arm_up + _cross2(guard_enu - hinge_enu, f_enu)
@@ -266,10 +270,19 @@ class WallContact:
     k_n_m: float = 300.0               # 1.25 N at 4 mm
     c_n_s_m: float = 5.0
     friction: float = 0.2
+    # Coulomb friction regularised below this sliding speed, or below the speed one step of
+    # full friction would cancel on the lightest thing it acts on (an arm, its inertia at
+    # the guard), whichever is larger: explicit friction never reverses the sliding within
+    # a step (sim_bridge.physics does the same)
+    v_eps_m_s: float = field(default_factory=lambda: _physics_defaults().friction_v_eps_m_s)
+    arm_mass_at_guard_kg: float = 0.08
 
     @classmethod
-    def for_world(cls, world, vehicle: VehicleConfig | None = None) -> WallContact:
-        return cls(world, VehicleGeometry(vehicle or VehicleConfig()))
+    def for_world(cls, world, vehicle: VehicleConfig | None = None,
+                  model: QuadModel | None = None) -> WallContact:
+        m = model or QuadModel(vehicle or VehicleConfig())
+        return cls(world, VehicleGeometry(m.vehicle),
+                   arm_mass_at_guard_kg=m.arm_inertia_kg_m2 / m.vehicle.arm_lever_m ** 2)
 
     @property
     def guard_radius_m(self) -> float:
@@ -317,7 +330,8 @@ def _yaw_ned(q: np.ndarray) -> float:
 
 
 def guard_forces(c: WallContact, s: QuadState, centres_flu_m: np.ndarray | None = None,
-                 eps_m: float = 1e-4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 eps_m: float = 1e-4, dt: float = 0.002
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each guard's force from the walls (n, 2, world ENU N) and, as offsets from the
     centre of gravity in ENU, the hinges and the (bent) guard centres. World ENU = the
     world's start + PX4's local (east, north): PX4's origin is where the vehicle started.
@@ -351,8 +365,9 @@ def guard_forces(c: WallContact, s: QuadState, centres_flu_m: np.ndarray | None 
         vn = float(v_c @ nrm)
         fn = max(0.0, c.k_n_m * (radius - d0[i]) - c.c_n_s_m * vn)
         vt = v_c - vn * nrm
-        speed_t = float(np.linalg.norm(vt))
-        forces[i] = fn * nrm - (c.friction * fn * vt / speed_t if speed_t > 1e-4 else 0.0)
+        v_eps = max(c.v_eps_m_s, c.friction * fn * dt / c.arm_mass_at_guard_kg)
+        speed_t = max(float(np.linalg.norm(vt)), v_eps)
+        forces[i] = fn * nrm - c.friction * fn * vt / speed_t
     return forces, hinges, arms
 
 
@@ -638,7 +653,7 @@ class HilRun:
         self.max_sim_s = max_sim_s
         self.seed = seed
         self.contact = (None if world is None else
-                        WallContact.for_world(world, self.model.vehicle))
+                        WallContact.for_world(world, model=self.model))
         self.with_arm_feed = arm_feed
         self.sim: HilSimulator | None = None
         self.error: BaseException | None = None
