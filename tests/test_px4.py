@@ -80,6 +80,15 @@ def test_params_script_sets_each_parameter_and_refuses_bad_names():
         params_script({"X; reboot": 1})
 
 
+def test_the_daemon_reads_the_arm_feed_only_where_there_is_one():
+    from sim_bridge.px4.flight import px4_daemon_config
+    cfg = px4_daemon_config("udpin://127.0.0.1:14541", max_time_s=30.0,
+                            arm_feed=("127.0.0.1", 14661))
+    assert cfg["arms"] == {"source": "udp", "udp_host": "127.0.0.1", "udp_port": 14661}
+    assert px4_daemon_config("udpin://127.0.0.1:14541", max_time_s=30.0)["arms"] == {
+        "source": "none"}
+
+
 def test_instance_claims_never_collide():
     a, fd_a = claim_instance()
     try:
@@ -235,7 +244,7 @@ def test_wall_contact_pushes_the_guards_back_and_friction_opposes_sliding():
     f, m = contact_wrench(c, _facing_east(0.70))
     assert not f.any() and not m.any()                     # 8.5 cm short of the wall
     f, m = contact_wrench(c, _facing_east(0.789))          # both front guards 4 mm in
-    assert f[1] == pytest.approx(-2 * 300.0 * 0.004, rel=0.05) and f[0] == 0.0
+    assert f[1] == pytest.approx(-2 * c.k_n_m * 0.004, rel=0.05) and f[0] == 0.0
     assert m[2] == pytest.approx(0.0, abs=1e-9)            # symmetric: no yaw moment
     f, m = contact_wrench(c, _facing_east(0.789, vel_ned=(0.1, 0.0, 0.0)))   # sliding north
     assert f[0] == pytest.approx(-0.2 * abs(f[1]), rel=1e-6)
@@ -362,21 +371,21 @@ def test_the_arm_feed_sends_bend_plus_bias_at_its_rate():
 
 def test_px4_flies_the_tactile_box_mission_on_our_physics(px4_build, tmp_path):
     """The tactile mission flown by PX4's controllers: the daemon talks only to PX4, the
-    walls act on our HIL physics and reach snamd through PX4's estimate. Measured here:
-    one 150 s run touched 4.2 s in, pivoted at the four corners within 2-4.5 cm of the
-    box's, then did not find the closing face again (stuck_gave_up; 300 points, precision
-    88.7 %, mean error 2.3 cm, coverage 74 %); another lost contact mid-way along the third
-    face (a false "wall ended"). Asserted: the first contact and the first two corners."""
-    r = fly(px4_build, tmp_path / "m", backend="hil", world="box", max_time_s=45.0)
-    text = "\n".join(r.daemon_lines)
-    assert r.rc == 0 and r.px4_rc == 0, text[-2000:]
-    assert "first contact at" in text and "contact normal +X" in text, text[-3000:]
-    pivots = [tuple(float(v) for v in line.split("pivot about (")[1].rstrip(")").split(","))
-              for line in r.daemon_lines if "pivot about (" in line]
-    corners = np.array([[1.0, 0.5], [2.22, 0.5]])         # the box's, in the order flown
-    assert len(pivots) >= 2, text[-3000:]
-    for p, c in zip(pivots[:2], corners, strict=True):
-        assert np.hypot(*(np.array(p) - c)) < 0.06, (p, c)
+    walls push on our HIL physics' sprung guards, the arm angles reach snamd on their
+    feed and motion capture reaches EKF2 as external vision, as in the thesis' lab.
+    Measured here (3 cold starts): loop closed after 64 s, area accuracy 99.4-99.7 %,
+    coverage 100 %, precision 100 %, mean error 1.6-1.9 mm. Asserted: issue 11's box
+    targets (area >= 99 %, coverage and precision >= 98 %)."""
+    from sim_bridge.px4.flight import run_px4_demo
+    m = run_px4_demo("box", tmp_path / "m", build=str(px4_build), max_time_s=150.0,
+                     quiet=True)
+    text = (tmp_path / "m" / "daemon.log.txt").read_text()
+    mp = m["map"]
+    assert m["end_reason"] == "loop_closed", text[-3000:]
+    assert "arm sensors: arm feed: receiving" in text
+    assert mp["coverage"] >= 0.98 and mp["precision"] >= 0.98, mp
+    assert mp["mean_error_m"] <= 0.005, mp
+    assert mp["boxes"][0]["area_accuracy"] >= 0.99, mp["boxes"]
 
 
 def test_demo_autopilot_px4_without_a_build_fails_in_one_line(tmp_path, monkeypatch, capsys):

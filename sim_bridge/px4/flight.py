@@ -25,6 +25,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -74,21 +75,42 @@ class FlightResult:
     daemon_lines: list[str] = field(default_factory=list)
     px4_lines: list[str] = field(default_factory=list)
     px4_rc: int | None = None
+    hil_sim_s: float | None = None      # HIL: simulated seconds stepped ...
+    hil_wall_s: float | None = None     # ... in this many wall seconds
+    during_error: BaseException | None = None    # what ``fly(during=...)`` raised
+
+
+@dataclass
+class FlightHandle:
+    """What ``fly(during=...)`` acts on while the mission flies (a fault injected, PX4
+    watched): PX4 (its console, its log), our HIL physics (None over SIH), the daemon's
+    process and its output so far (a list that grows; wall-clock time stamps)."""
+
+    px4: Px4Sitl
+    hil: HilRun | None
+    daemon: subprocess.Popen
+    daemon_lines: list[str]
+    out: Path
 
 
 def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.0,
         timeout_s: float = 300.0, user_config: dict[str, Any] | None = None,
         quiet: bool = True, world: str | None = None,
-        stop: threading.Event | None = None, position: str = "vision") -> FlightResult:
+        stop: threading.Event | None = None, position: str = "vision",
+        during: Callable[[FlightHandle], None] | None = None) -> FlightResult:
     """PX4 + ``snamd run``; PX4 (and our HIL physics) stopped whatever happens.
 
     ``backend``: "sih" (PX4's own physics) or "hil" (sim_bridge.px4.hil's, in real time,
     with ``world``'s obstacles against the guards; ``position``: what EKF2 fuses, "vision"
     (motion capture as external vision) or "gps", :data:`sim_bridge.px4.hil.POSITION_SOURCES`).
     ``stop`` set: SIGTERM to the daemon (it holds and writes its files), then PX4 is
-    stopped."""
+    stopped. ``during``: called with a :class:`FlightHandle` on a thread of its own once the
+    daemon has started; PX4 is stopped only after it returns (waited for until
+    ``timeout_s``), so what PX4 does once the daemon is gone can be watched; what it raised
+    is :attr:`FlightResult.during_error`."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    hil: HilRun | None = None
     if backend == "hil":
         hil = HilRun(build, real_time=True, world=load_world(world) if world else None,
                      arm_feed=True, position=position).start()
@@ -103,6 +125,8 @@ def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.
     dm = None
     lines: list[str] = []
     ready = None
+    hook: threading.Thread | None = None
+    hook_error: list[BaseException] = []
     try:
         px4.wait_for(STARTUP_DONE, 60.0)
         cfg = px4_daemon_config(px4.companion_url, max_time_s=max_time_s, user=user_config,
@@ -124,6 +148,16 @@ def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.
                             p.send_signal(signal.SIGTERM)
                         return
             threading.Thread(target=pass_stop, daemon=True).start()
+        if during is not None:
+            handle, act = FlightHandle(px4, hil, dm, lines, out), during
+
+            def run_during() -> None:
+                try:
+                    act(handle)
+                except BaseException as e:      # handed back in the result
+                    hook_error.append(e)
+            hook = threading.Thread(target=run_during, daemon=True, name="fly-during")
+            hook.start()
         for raw in dm.stdout:
             line = raw.decode(errors="replace").rstrip()
             lines.append(line)
@@ -136,6 +170,8 @@ def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.
         except subprocess.TimeoutExpired:
             dm.terminate()
             rc = dm.wait(15.0)
+        if hook is not None:
+            hook.join(max(1.0, t_end - time.monotonic()))
         ready = px4.first(READY_FOR_TAKEOFF)
     finally:
         if dm is not None and dm.poll() is None:
@@ -144,7 +180,11 @@ def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.
         px4_rc = stop_px4()
         (out / "px4.log").write_text("\n".join(px4.log_lines) + "\n")
         (out / "daemon.log.txt").write_text("\n".join(lines) + "\n")
-    return FlightResult(rc, out, ready, lines, list(px4.log_lines), px4_rc)
+    sim = hil.sim if backend == "hil" else None
+    return FlightResult(rc, out, ready, lines, list(px4.log_lines), px4_rc,
+                        None if sim is None else sim.stats.sim_s,
+                        None if sim is None else sim.stats.wall_s,
+                        hook_error[0] if hook_error else None)
 
 
 def free_air_force(trajectory_csv: Path, *,
@@ -213,6 +253,8 @@ def run_px4_demo(world: str, out: Path, *, build: str | None = None,
         world_name=w.name, traj_xy_m=traj.xy, free_radius_m=free_radius_m(VehicleConfig()),
         extra={"source": "demo", "autopilot": "px4", "px4_build": str(px4_build),
                "px4_position": position,
+               "hil_speed": (r.hil_sim_s / r.hil_wall_s if r.hil_sim_s and r.hil_wall_s
+                             else None),
                "px4_ready_s": r.px4_ready_s, "wall_time_s": time.monotonic() - t0,
                "daemon": {k: v for k, v in dm.items() if k != "config"},
                "config": dm.get("config")})

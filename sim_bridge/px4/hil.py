@@ -29,6 +29,7 @@ import math
 import socket
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
@@ -193,12 +194,14 @@ def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def step(model: QuadModel, s: QuadState, u_cmd: np.ndarray, dt: float,
          contact: WallContact | None = None,
-         push_ned_n: np.ndarray | None = None) -> QuadState:
+         push_ned_n: np.ndarray | None = None,
+         moment_frd_nm: np.ndarray | None = None) -> QuadState:
     """One physics step (semi-implicit Euler, dt <= 2 ms with contact); the ground is
     z_ned = 0. ``contact``: the world's obstacles against the guards
     (:func:`guard_forces`): each guard's force goes to the body through its hinge, its
     moment about the hinge into the arm's spring, the spring's moment into the body.
-    ``push_ned_n``: any other external force on the centre of gravity (a test's push)."""
+    ``push_ned_n``: any other external force on the centre of gravity (a test's push);
+    ``moment_frd_nm``: any other external moment on the body (a knock that tilts it)."""
     u_cmd = np.clip(np.asarray(u_cmd, float), 0.0, 1.0)
     u = s.motor_u + (u_cmd - s.motor_u) * min(1.0, dt / model.motor_tau_s)
     thrust = model.thrust_max_n * u
@@ -226,6 +229,8 @@ def step(model: QuadModel, s: QuadState, u_cmd: np.ndarray, dt: float,
         yaw_up += float(_cross2(hinge_enu, f_enu).sum())
         tau_arm_up = tau_arm_up + _cross2(guard_enu - hinge_enu, f_enu)
     moment_frd[2] -= yaw_up                     # FRD z is down
+    if moment_frd_nm is not None:
+        moment_frd = moment_frd + moment_frd_nm
     acc = f_ned / model.mass_kg
     inertia = np.asarray(model.inertia_kg_m2)
     w = s.rates_frd_rad_s
@@ -267,7 +272,12 @@ class WallContact:
 
     world: Any
     geometry: VehicleGeometry
-    k_n_m: float = 300.0               # 1.25 N at 4 mm
+    # a compliant guard on a wall: 1.25 N at 4 mm, so every map point sits 3-4 mm inside
+    # the wall (the lock-step MuJoCo contact gives ~10 um). Measured on box under PX4: at
+    # 3000 N/m and 10 N s/m (0.4 mm) the mean error fell from 1.7 to 0.9 mm, but the
+    # stiffer, less damped contact bounced at the corners and the box's dimensions, which
+    # its extreme points set, came out 97.6-98.5 % instead of 98.8-99.6 %
+    k_n_m: float = 300.0
     c_n_s_m: float = 5.0
     friction: float = 0.2
     # Coulomb friction regularised below this sliding speed, or below the speed one step of
@@ -529,12 +539,16 @@ class HilSimulator:
     def __init__(self, port: int, *, model: QuadModel | None = None, real_time: bool = False,
                  seed: int = 0, noise: SensorNoise | None = None,
                  contact: WallContact | None = None,
-                 arm_feed: tuple[str, int] | None = None, position: str = "gps"):
+                 arm_feed: tuple[str, int] | None = None, position: str = "gps",
+                 record_truth: bool = False):
         if position not in POSITION_SOURCES:
             raise ValueError(f"position source {position!r}: one of {POSITION_SOURCES}")
         self.port = port
         self.position = position
         self._next_vision_s = 0.0
+        # (t_s, north, east, down, v_n, v_e, v_d, yaw_ned) after each step, when asked:
+        # the truth an estimate (PX4's, stamped with its lockstep clock) is held against
+        self.truth: list[tuple[float, ...]] | None = [] if record_truth else None
         self.model = model or QuadModel()
         self.real_time = real_time
         self.rng = np.random.default_rng(seed)
@@ -546,6 +560,8 @@ class HilSimulator:
             self.state = QuadState(q_frd_to_ned=np.array([math.cos(yaw_ned / 2), 0.0, 0.0,
                                                           math.sin(yaw_ned / 2)]))
         self.u = np.zeros(4)
+        # an external force (NED) and moment (FRD) until a simulated time: disturb()
+        self._disturbance: tuple[np.ndarray, np.ndarray, float] | None = None
         self.arm_feed = (None if arm_feed is None else
                          ArmFeed(arm_feed, self.model.n_arms, np.random.default_rng(seed + 1)))
         self.stats = HilStats()
@@ -557,6 +573,17 @@ class HilSimulator:
         self._conn: socket.socket | None = None
         self._mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=51)
         self._mav.robust_parsing = True
+
+    def disturb(self, force_ned_n: Sequence[float] = (0.0, 0.0, 0.0),
+                moment_frd_nm: Sequence[float] = (0.0, 0.0, 0.0),
+                duration_s: float = 0.1) -> float:
+        """An external force on the centre of gravity (NED) and moment on the body (FRD)
+        for the next ``duration_s`` simulated seconds, set from any thread: a gust or a knock
+        while PX4 flies (a fault injected). Returns the simulated time it starts at."""
+        t0 = self.state.t_s
+        self._disturbance = (np.asarray(force_ned_n, float), np.asarray(moment_frd_nm, float),
+                             t0 + float(duration_s))
+        return t0
 
     def accept(self, timeout_s: float = 60.0) -> None:
         t0 = time.monotonic()
@@ -609,11 +636,18 @@ class HilSimulator:
             # lockstep: PX4 answers each step once its modules have run it; before its
             # outputs start (boot), a short wait keeps the boot near real time
             self._receive(1.0 if self.stats.controls else STEP_US * 1e-6)
+            d = self._disturbance
+            push, moment = (d[0], d[1]) if d is not None and self.state.t_s < d[2] else \
+                (None, None)
             for _ in range(SUBSTEPS):
                 self.state = step(self.model, self.state, self.u,
-                                  STEP_US * 1e-6 / SUBSTEPS, self.contact)
+                                  STEP_US * 1e-6 / SUBSTEPS, self.contact, push, moment)
             if self.arm_feed is not None:
                 self.arm_feed.poll(self.state)
+            if self.truth is not None:
+                st = self.state
+                self.truth.append((st.t_s, *st.pos_ned_m, *st.vel_ned_m_s,
+                                   _yaw_ned(st.q_frd_to_ned)))
             self.stats.steps += 1
             if self.real_time:
                 ahead = (self.stats.steps - n0) * STEP_US * 1e-6 - (time.monotonic() - t0)
@@ -643,12 +677,13 @@ class HilRun:
 
     def __init__(self, build, *, model: QuadModel | None = None, real_time: bool = True,
                  max_sim_s: float = 3600.0, seed: int = 0, world=None,
-                 arm_feed: bool = False, position: str = "gps"):
+                 arm_feed: bool = False, position: str = "gps", record_truth: bool = False):
         self.model = model or QuadModel()
         self.px4 = Px4Sitl(build, airframe=10016, simulator=None, model=None,
                            params={**COMPANION_PARAMS, **self.model.px4_params(),
                                    **position_params(position)})
         self.position = position
+        self.record_truth = record_truth
         self.real_time = real_time
         self.max_sim_s = max_sim_s
         self.seed = seed
@@ -666,7 +701,7 @@ class HilRun:
             self.sim = HilSimulator(4560 + self.px4.instance, model=self.model,
                                     real_time=self.real_time, seed=self.seed,
                                     contact=self.contact, arm_feed=self.arm_feed_addr,
-                                    position=self.position)
+                                    position=self.position, record_truth=self.record_truth)
         except BaseException:
             self.px4.stop()
             raise
