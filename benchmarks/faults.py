@@ -179,13 +179,7 @@ def _row(o: S.FaultOutcome) -> list[str]:
 def table(outcomes: list[S.FaultOutcome]) -> str:
     head = ["fault", "injected (what, when)", "survived", "safe reaction",
             "reaction latency (wall)", "map points lost"]
-    rows = [_row(o) for o in outcomes]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(c.replace("|", "/") for c in r) + " |" for r in rows]
-    notes = [f"- {o.name}: {n}" for o in outcomes for n in o.notes]
-    if notes:
-        lines += ["", "Notes:", *notes]
-    return "\n".join(lines)
+    return S.outcome_table(head, [_row(o) for o in outcomes], outcomes)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -65,6 +65,7 @@ FILE_TIERS: dict[str, str] = {
     "test_docker.py": "e2e",
     "test_arm64.py": "e2e",
     "test_px4.py": "e2e",
+    "test_px4_faults.py": "unit",
     "test_explore.py": "unit",
     "test_explore_sim.py": "sim",
     "test_ground_texts.py": "unit",

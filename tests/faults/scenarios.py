@@ -453,3 +453,14 @@ def _kill_mission_t(lines: list[str], t_wall: float | None) -> float | None:
         if m and t_line is not None and t_wall is not None:
             return float(m.group(1)) + (t_wall - t_line) * SPEED
     return None
+
+
+def outcome_table(head: list[str], rows: list[list[str]], outcomes: list[FaultOutcome]) -> str:
+    """A Markdown table of the outcomes' rows (a ``|`` inside a cell becomes ``/``) and
+    their notes below it: the fault benchmarks' results files."""
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(c.replace("|", "/") for c in r) + " |" for r in rows]
+    notes = [f"- {o.name}: {n}" for o in outcomes for n in o.notes]
+    if notes:
+        lines += ["", "Notes:", *notes]
+    return "\n".join(lines)
