@@ -100,20 +100,43 @@ def _off_line_m(pts: np.ndarray, line: tuple[np.ndarray, np.ndarray]) -> np.ndar
     return np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0])
 
 
-def _straight_filter(pts: list[_Pt], face: _LineAcc) -> list[_Pt]:
-    """On a long straight face, drop points more than ``OFF_LINE_M`` off its line: what the
-    sensors got wrong, not wall. A face is straight when its points' spread across the
-    fitted line is under 3 % of their spread along it (a wall, not a curve)."""
-    if not pts or face.n < 10 or face.span < 0.3:
+def _straight_filter(pts: list[_Pt], face: _LineAcc,
+                     slot_sums: dict[tuple, list]) -> list[_Pt]:
+    """On a long straight face, the points to keep: what the sensors got wrong is not
+    wall. Dropped is a sample more than ``OFF_LINE_M`` off the face's fitted line, and one
+    whose slot's mean (the point the map will hold, see ``ContactMapper._dedup``) is more
+    than ``OFF_LINE_MEAN_M`` off it. A face is straight when its points' spread across the
+    fitted line is under 3 % of their spread along it (a wall, not a curve).
+
+    Why two bounds: a sample's noise across the wall is 1.5-1.8 mm RMS in the lock-step
+    simulator, a slot's mean of several samples 0.6-0.7 mm; a guard rolling round a
+    convex corner is 4-6 mm off, within a sample's spread but far outside a mean's, and
+    those few points set an outline's extent (a box's dimensions, its area accuracy)."""
+    if not pts or not _can_judge(face):
         return pts
     fit = face.fit()
     if fit is None or fit[1] > 0.03:
         return pts
-    off = _off_line_m(np.asarray([q.p for q in pts]), fit[0])
-    return [q for q, o in zip(pts, off, strict=True) if o <= OFF_LINE_M]
+    keep = _off_line_m(np.asarray([q.p for q in pts]), fit[0]) <= OFF_LINE_M
+    means = np.asarray([_slot_mean(slot_sums, q) for q in pts])
+    keep &= _off_line_m(means, fit[0]) <= OFF_LINE_MEAN_M
+    return [q for q, k in zip(pts, keep, strict=True) if k]
+
+
+def _slot_mean(slot_sums: dict[tuple, list], q: _Pt) -> np.ndarray:
+    acc = slot_sums.get(q.key)
+    return acc[0] / acc[1] if acc is not None and acc[1] else q.p
 
 
 OFF_LINE_M = 0.006
+OFF_LINE_MEAN_M = 0.003
+STRAIGHT_MIN_POINTS = 10
+STRAIGHT_MIN_SPAN_M = 0.3
+
+
+def _can_judge(face: _LineAcc) -> bool:
+    """Enough of a face to tell a straight wall from a curve (:func:`_straight_filter`)."""
+    return face.n >= STRAIGHT_MIN_POINTS and face.span >= STRAIGHT_MIN_SPAN_M
 
 
 def _intersect(l1: tuple[np.ndarray, np.ndarray], l2: tuple[np.ndarray, np.ndarray]
@@ -171,7 +194,7 @@ class ContactMapper:
         self._line = _LineAcc()
         self._held: list[np.ndarray] = []         # this face's tail, not yet released
         self._held_s: list[float] = []            # their positions along lambda
-        self._head_open = False                   # this face's head waits for a cut too
+        self._head_s: float | None = None         # this face's corner cut, along lambda
         self._prev: tuple[tuple[np.ndarray, np.ndarray], np.ndarray, list] | None = None
         self._acc: dict[tuple, list] = {}
         self._slots: set[tuple] = set()
@@ -231,6 +254,7 @@ class ContactMapper:
             self._face = face_id
             self._lam_w = lam_w
             self._line = _LineAcc(lam_w)
+            self._head_s = None
         touching = set(int(i) for i in idx)
         for g in list(self._pending):
             if g not in touching:         # left the face before confirming: edge roll-off
@@ -253,6 +277,8 @@ class ContactMapper:
         if not confirmed:
             return
         grid = self.cfg.grid_m
+        if self._head_s is not None:      # past the corner cut behind: not this face's
+            confirmed = [p for p in confirmed if self._s(p) >= self._head_s]
         self._face_pts += confirmed
         for p in confirmed:
             sp = self._s(p)
@@ -267,15 +293,34 @@ class ContactMapper:
             line = self._face_line()
             if line is not None:
                 self._cut_corner(line, out)
-        if self._prev is None:
+        # the head is released once the face is long enough for the straight filter to
+        # judge it: a guard rolling round the convex corner behind puts its first points
+        # 4-6 mm off the new wall, which a filter that cannot judge yet would let through
+        if self._prev is None and _can_judge(self._line):
             edge = self._line.smax - self.TAIL_M
             if self._held_s and min(self._held_s) <= edge:
-                out += _straight_filter([p for p, sp in zip(self._held, self._held_s,
-                                                            strict=True) if sp <= edge],
-                                        self._line)
+                out += self._vouch([p for p, sp in zip(self._held, self._held_s,
+                                                       strict=True) if sp <= edge])
                 keep = [i for i, sp in enumerate(self._held_s) if sp > edge]
                 self._held = [self._held[i] for i in keep]
                 self._held_s = [self._held_s[i] for i in keep]
+
+    def _vouch(self, pts: list[_Pt]) -> list[_Pt]:
+        """The points of ``pts`` the face's straight line vouches for; the rest discarded."""
+        kept = _straight_filter(pts, self._line, self._acc)
+        if len(kept) < len(pts):
+            ids = {id(q) for q in kept}
+            self._discard([q for q in pts if id(q) not in ids])
+        return kept
+
+    def _discard(self, pts: list[_Pt]) -> None:
+        """Samples that are not wall leave their slot's mean too: a slot straddling a
+        corner cut would otherwise publish a mean pulled past the corner."""
+        for q in pts:
+            acc = self._acc.get(q.key)
+            if acc is not None and acc[1] > 0:
+                acc[0] -= q.p
+                acc[1] -= 1
 
     def _face_line(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The current face's line once ``LINE_M`` of it is known and it is a line."""
@@ -287,14 +332,20 @@ class ContactMapper:
     def _end_face(self, out: list[np.ndarray], confirmed: list[np.ndarray]) -> None:
         """The face ends: its held tail waits for the next face's line."""
         self._add_to_face(confirmed, out)
+        if self._prev is not None and self._line.n == 0:
+            # a face without a point of its own (lambda swung through a diagonal for a
+            # tick or two at a convex corner): the corner behind is still the next face's
+            self._held, self._held_s, self._face_pts = [], [], []
+            self._line = _LineAcc()
+            return
         if self._prev is not None:            # two corners in a row unresolved: let go
             out += self._prev[2]
             self._prev = None
         line = self._face_line()
         if line is not None and self._held:
-            self._prev = (line, self._lam_w, _straight_filter(self._held, self._line))
+            self._prev = (line, self._lam_w, self._vouch(self._held))
         else:
-            out += _straight_filter(self._held, self._line)
+            out += self._vouch(self._held)
         self._held, self._held_s, self._face_pts = [], [], []
         self._line = _LineAcc()
 
@@ -307,13 +358,17 @@ class ContactMapper:
             out += old_tail
             return
         s_e_old = float(e @ old_lam)
-        out += [q for q in old_tail if float(q.p[:2] @ old_lam) <= s_e_old + self.EDGE_MARGIN_M]
+        beyond = [float(q.p[:2] @ old_lam) > s_e_old + self.EDGE_MARGIN_M for q in old_tail]
+        out += [q for q, b in zip(old_tail, beyond, strict=True) if not b]
+        self._discard([q for q, b in zip(old_tail, beyond, strict=True) if b])
         s_e_new = float(e @ self._lam_w)
-        keep = [i for i, sp in enumerate(self._held_s) if sp >= s_e_new - self.EDGE_MARGIN_M]
+        self._head_s = s_e_new - self.EDGE_MARGIN_M
+        keep = [i for i, sp in enumerate(self._held_s) if sp >= self._head_s]
+        self._discard([q for q, sp in zip(self._held, self._held_s, strict=True)
+                       if sp < self._head_s])
         self._held = [self._held[i] for i in keep]
         self._held_s = [self._held_s[i] for i in keep]
-        self._face_pts = [p for p in self._face_pts
-                          if self._s(p) >= s_e_new - self.EDGE_MARGIN_M]
+        self._face_pts = [p for p in self._face_pts if self._s(p) >= self._head_s]
         self._line = _LineAcc(self._lam_w)
         for p in self._face_pts:
             self._line.add(p)
@@ -327,7 +382,7 @@ class ContactMapper:
         if self._prev is not None:
             out += self._prev[2]
             self._prev = None
-        out += _straight_filter(self._held, self._line)
+        out += self._vouch(self._held)
         self._held, self._held_s = [], []
         return self._dedup(out)
 

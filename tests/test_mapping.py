@@ -17,7 +17,7 @@ import pytest
 
 from snamd.config import MappingConfig, VehicleConfig, WrenchConfig
 from snamd.frames import rot_body_to_world
-from snamd.mapping import BlockMapper, ContactMapper, make_mapper
+from snamd.mapping import STRAIGHT_MIN_SPAN_M, BlockMapper, ContactMapper, make_mapper
 from snamd.vehicle import VehicleGeometry, unit
 from snamd.wrench import arm_spring_forces
 
@@ -138,25 +138,55 @@ def _feed_fl(m, point_w, yaw, face_id, touching=True):
 
 def test_contact_mapper_holds_unconfirmed_points_and_the_face_tail():
     """A guard's point is released only once the guard has touched CONFIRM_M further on,
-    and the last TAIL_M of the face stays held (for a corner cut); flush releases all."""
+    nothing of a face before enough of it is known for the straight filter to judge it
+    (STRAIGHT_MIN_SPAN_M confirmed), and the last TAIL_M of the face stays held (for a
+    corner cut); flush releases all."""
     m = ContactMapper(GEOM, MappingConfig())
     x_wall = 1.0
     behind = ContactMapper.CONFIRM_M + ContactMapper.TAIL_M
     released = []
-    for y in np.arange(0.0, 0.3001, 0.002):
+    for y in np.arange(0.0, 0.5001, 0.002):
         new = _feed_fl(m, (x_wall, y), 0.0, 1)
         released.append(new)
         if len(new):
             assert new[:, 1].max() <= y - behind + 0.01      # the map stays behind the guard
+            assert y >= STRAIGHT_MIN_SPAN_M + ContactMapper.CONFIRM_M - 0.005
     released = np.vstack(released)
-    assert released[:, 1].max() == pytest.approx(0.3 - behind, abs=0.01)
+    assert released[:, 1].max() == pytest.approx(0.5 - behind, abs=0.01)
     rest = m.flush()
     assert len(m.flush()) == 0                               # once
     pts = np.vstack([released, rest])
     np.testing.assert_allclose(pts[:, 0], x_wall, atol=1e-9)   # all on the wall
     assert rest[:, 1].min() > released[:, 1].max()
-    assert pts[:, 1].max() == pytest.approx(0.3, abs=0.01)   # up to where the guard was
-    assert len(pts) == 31                                    # one per 1 cm cell, 0 .. 0.30
+    assert pts[:, 1].max() == pytest.approx(0.5, abs=0.01)   # up to where the guard was
+    assert len(pts) == 51                                    # one per 1 cm cell, 0 .. 0.50
+
+
+def test_contact_mapper_corner_cut_survives_a_transient_face_and_binds_later_points():
+    """At a convex corner lambda may swing through a diagonal for a tick with no contact
+    (a face with no point of its own): the corner behind is still cut when the next face's
+    line is known. And once cut, a sample that arrives later past the cut (a trailing guard
+    still rounding the edge) is not the new face's: the map stays inside the corner."""
+    m = ContactMapper(GEOM, MappingConfig())
+    x1, ye = 1.0, 0.5
+    out = [_feed_fl(m, (x1, y), 0.0, 1) for y in np.arange(0.0, ye + 0.06, 0.002)]
+    out.append(_feed_fl(m, (x1 + 0.01, ye + 0.01), -math.pi / 4, 9, touching=False))
+    out += [_feed_fl(m, (x, ye), -math.pi / 2, 2) for x in np.arange(x1 - 0.03, x1 + 0.3, 0.002)]
+    out.append(_feed_fl(m, (x1 - 0.02, ye), -math.pi / 2, 2))     # late, past the cut
+    out += [_feed_fl(m, (x, ye), -math.pi / 2, 2) for x in np.arange(x1 + 0.3, x1 + 0.6, 0.002)]
+    pts = np.vstack(out + [m.flush()])
+    assert np.all(pts[:, 0] >= x1 - 1e-9) and np.all(pts[:, 1] <= ye + 1e-9)
+    face1 = pts[np.abs(pts[:, 0] - x1) < 1e-6]
+    assert face1[:, 1].max() > ye - 0.02                  # cut at the corner, not released
+
+
+def test_contact_mapper_short_face_released_at_the_end():
+    """A face too short for the straight filter to judge keeps its points until it ends
+    (here: the mission's end) and then gives every one of them."""
+    m = ContactMapper(GEOM, MappingConfig())
+    out = [_feed_fl(m, (1.0, y), 0.0, 1) for y in np.arange(0.0, 0.2001, 0.002)]
+    assert sum(len(p) for p in out) == 0
+    assert len(m.flush()) == 21
 
 
 def test_contact_mapper_drops_the_roll_off_and_cuts_an_outer_corner():
