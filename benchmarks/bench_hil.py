@@ -8,9 +8,9 @@ simulated seconds per wall second on the ground and in the air. Meanwhile a seco
 link on PX4's ground-station port records LOCAL_POSITION_NED, whose ``time_boot_ms`` is
 PX4's lockstep clock, i.e. our simulated time: each sample is held against the physics'
 truth at that instant. Printed per horizontal axis: the estimate's bias and noise
-(position, velocity) while hovering, and the delay that best lines the estimated velocity
-up with the true one over the whole flight. These are the levels the lock-step simulator's
-sensors (sim_bridge.sim_config.SensorConfig) are compared with.
+(position, velocity) while hovering, and the delays that best line the estimated position
+and velocity up with the true ones over the whole flight. These are the levels the
+lock-step simulator's sensors (sim_bridge.sim_config.SensorConfig) are compared with.
 
 With the daemon the physics is paced to real time; ``snamd demo --autopilot px4`` writes
 the speed it held into metrics.json (``hil_speed``).
@@ -72,7 +72,8 @@ class GcsRecorder:
 def estimate_errors(est: np.ndarray, truth: np.ndarray, airborne_t0: float,
                     hover_t0: float) -> dict[str, float]:
     """Bias and noise (std) of the estimate per horizontal axis while hovering (t >=
-    ``hover_t0``), and the velocity delay over the flight (t >= ``airborne_t0``)."""
+    ``hover_t0``), and the delays of position and velocity over the flight (t >=
+    ``airborne_t0``: the climb to the hover height is the motion they are read from)."""
     t_true = truth[:, 0]
     out: dict[str, float] = {}
 
@@ -89,9 +90,11 @@ def estimate_errors(est: np.ndarray, truth: np.ndarray, airborne_t0: float,
         out[f"vel_{name}_sigma_mm_s"] = 1e3 * float(ev.std())
     fl = est[est[:, 0] >= airborne_t0]
     lags = np.arange(0.0, 0.2001, 0.002)
-    cost = [float(np.mean((fl[:, 4:7] - np.stack([at(fl[:, 0] - lag, c) for c in (4, 5, 6)],
-                                                  1)) ** 2)) for lag in lags]
-    out["vel_delay_ms"] = 1e3 * float(lags[int(np.argmin(cost))])
+    for name, cols in (("pos", (1, 2, 3)), ("vel", (4, 5, 6))):
+        cost = [float(np.mean((fl[:, cols[0]:cols[-1] + 1]
+                               - np.stack([at(fl[:, 0] - lag, c) for c in cols], 1)) ** 2))
+                for lag in lags]
+        out[f"{name}_delay_ms"] = 1e3 * float(lags[int(np.argmin(cost))])
     out["samples"] = float(len(hover))
     return out
 

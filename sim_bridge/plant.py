@@ -52,7 +52,8 @@ class PlantStep:
 
     ``state``: the true state the step started from (the one the controller and the
     sensors saw). ``q_wb``: the true attitude (w, x, y, z; FLU -> ENU) implied by the
-    actuation, computed only when an odometry sample was due (else None). ``odometry`` /
+    actuation, computed only when the odometry stream had a sample to take or to publish
+    (else None). ``odometry`` /
     ``arm_angles``: the sensors' new samples, None when none was due or it was dropped."""
 
     state: TrueState

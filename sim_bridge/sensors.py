@@ -3,8 +3,12 @@
 Seeded (``numpy.random.Generator`` streams spawned from one seed), so equal seeds give
 equal samples. Each stream samples on its own clock (``odom_rate_hz``, ``arm_rate_hz``):
 a call returns a new sample once its period has elapsed and None otherwise, so the
-caller may poll every physics step. No latency is modelled; a sample is stamped with
-the time it was taken.
+caller may poll every physics step. Odometry lags as PX4's estimate does (measured,
+sim_config.SensorConfig): the velocity, attitude and yaw rate taken from the truth at t
+are published (and stamped, as PX4 stamps its estimate) at t + ``odom_vel_delay_s``, to
+the physics step, with the position of ``odom_pos_delay_s`` before publishing (the truth
+then, taken back along the true velocity: over 2 ms that is exact to microns). The arm
+angles are stamped with the time they were taken.
 
 Odometry (what PX4's EKF, fused with motion capture, publishes): position and velocity
 with white noise per horizontal axis, z fixed at the flight height (vz = 0), the
@@ -21,7 +25,9 @@ vehicle without arm sensors (``has_arm_sensors: false``) never produces a sample
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections import deque
 
 import numpy as np
 
@@ -87,6 +93,11 @@ class Sensors:
         self._arm_offset = (np.radians(np.asarray(vehicle.arm_neutral_deg, float))
                             + self.arm_bias_rad).tolist()
         self._odom_clock = _Clock(cfg.odom_rate_hz)
+        self._pos_delay_s = float(cfg.odom_pos_delay_s)
+        self._vel_delay_s = float(cfg.odom_vel_delay_s)
+        # taken, not yet published: the sample (its position still to come) and that
+        # position's noise
+        self._odom_queue: deque[tuple[Odometry, float, float]] = deque()
         self._arm_clock = _Clock(cfg.arm_rate_hz)
         self._sig_pos = cfg.pos_sigma_m
         self._sig_vel = cfg.vel_sigma_m_s
@@ -97,27 +108,45 @@ class Sensors:
 
     def odometry_due(self, t_s: float) -> bool:
         """Whether :meth:`odometry` would take a sample at ``t_s`` (lets the caller skip
-        computing the attitude in between)."""
-        return self._odom_clock.peek(t_s)
+        computing the attitude in between): one is to be taken or one is to be published."""
+        return self._odom_clock.peek(t_s) or self._published_due(t_s)
+
+    def _published_due(self, t_s: float) -> bool:
+        return bool(self._odom_queue) and t_s + _EPS_T >= self._odom_queue[0][0].t_s
 
     def odometry(self, t_s: float, state: TrueState,
                  q_wb: tuple[float, float, float, float]) -> Odometry | None:
-        """A noisy odometry sample when one is due (``odom_rate_hz``), else None.
+        """The noisy odometry sample published at ``t_s`` (taken ``odom_vel_delay_s``
+        earlier at ``odom_rate_hz``, its position from ``state``, the truth at ``t_s``),
+        else None.
 
         ``q_wb`` is the true attitude (w, x, y, z), e.g.
         :func:`sim_bridge.autopilot.attitude_quaternion` of the autopilot's force.
         """
-        if not self._odom_clock.due(t_s):
+        if self._odom_clock.due(t_s):
+            o = self._take_odometry(t_s, state, q_wb)
+            if o is not None:
+                self._odom_queue.append(o)
+        if not self._published_due(t_s):
             return None
+        o, n_x, n_y = self._odom_queue.popleft()
+        d, sp = self._pos_delay_s, self._sig_pos
+        pos = (float(state.pos_xy_m[0] - state.vel_xy_m_s[0] * d) + sp * n_x,
+               float(state.pos_xy_m[1] - state.vel_xy_m_s[1] * d) + sp * n_y, self.height_m)
+        return dataclasses.replace(o, pos_enu_m=pos)
+
+    def _take_odometry(self, t_s: float, state: TrueState,
+                       q_wb: tuple[float, float, float, float]
+                       ) -> tuple[Odometry, float, float] | None:
+        """A sample of the truth now, stamped with the time it will be published; its
+        position (NaN here) is the truth when published, so its noise goes with it."""
         # every sample's noise is drawn, dropped or not: the noise of later samples does
         # not depend on the dropout probability
         e = self._rng_odom.standard_normal(8).tolist()
         p = self.cfg.odom_dropout_p
         if p > 0.0 and self._rng_odom_drop.random() < p:
             return None
-        sp, sv = self._sig_pos, self._sig_vel
-        pos = (float(state.pos_xy_m[0]) + sp * e[0], float(state.pos_xy_m[1]) + sp * e[1],
-               self.height_m)
+        sv = self._sig_vel
         vel = (float(state.vel_xy_m_s[0]) + sv * e[2], float(state.vel_xy_m_s[1]) + sv * e[3],
                0.0)
         qm = quat_multiply_tuple
@@ -128,8 +157,10 @@ class Sensors:
         if q[0] < 0.0:
             q = tuple(-c for c in q)
         rate = float(state.yaw_rate_rad_s) + self._sig_rate * e[7]
-        return Odometry(t_s=float(t_s), pos_enu_m=pos, vel_enu_m_s=vel,
-                        q_wb=q, yaw_rate_rad_s=rate)  # type: ignore[arg-type]
+        nan = math.nan
+        o = Odometry(t_s=float(t_s) + self._vel_delay_s, pos_enu_m=(nan, nan, nan),
+                     vel_enu_m_s=vel, q_wb=q, yaw_rate_rad_s=rate)  # type: ignore[arg-type]
+        return o, e[0], e[1]
 
     def arm_angles(self, t_s: float, state: TrueState) -> ArmAngles | None:
         """Noisy arm angles when due (``arm_rate_hz``), else None."""

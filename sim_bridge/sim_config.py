@@ -67,9 +67,17 @@ class AutopilotConfig:
 @dataclass(frozen=True)
 class SensorConfig:
     """What the companion computer receives: EKF odometry (motion capture fused) and the
-    four arm-angle IMUs. White Gaussian noise, no latency."""
+    four arm-angle IMUs. White Gaussian noise; the estimate lags the truth as PX4's EKF2 on
+    motion capture does, measured over HIL against the truth on its lockstep clock by
+    benchmarks/bench_hil.py (position 2 ms, velocity 8 ms; the attitude and yaw rate, not
+    measured, lag with the velocity). The arm angles do not lag (read off I2C as they are)."""
 
     odom_rate_hz: float = num(100.0, 1.0, 1000.0)
+    odom_pos_delay_s: float = num(0.002, 0.0, 0.5,
+                                  "position lag: published at t, the truth at t - delay")
+    odom_vel_delay_s: float = num(0.008, 0.0, 0.5,
+                                  "velocity, attitude and yaw-rate lag; also when a sample "
+                                  "taken is published")
     pos_sigma_m: float = num(0.001, 0.0, 1.0, "per horizontal axis")
     vel_sigma_m_s: float = num(0.005, 0.0, 5.0, "per horizontal axis")
     yaw_sigma_deg: float = num(0.2, 0.0, 30.0)

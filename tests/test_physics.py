@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import mujoco
@@ -433,7 +434,8 @@ def test_sensor_rates_are_100_hz():
     assert len(t_odo) == 200 and len(t_arm) == 200
     np.testing.assert_allclose(np.diff(t_odo), 0.01, atol=1e-9)
     np.testing.assert_allclose(np.diff(t_arm), 0.01, atol=1e-9)
-    assert all(o.t_s == t for t, o in odo if o is not None)
+    assert all(o.t_s == pytest.approx(t, abs=1e-12) for t, o in odo if o is not None)
+    assert t_odo[0] == pytest.approx(SensorConfig().odom_vel_delay_s)   # published late
     # a dt that does not divide the period: the average rate is still 100 Hz
     sensors = Sensors(SensorConfig(), VEH, seed=3)
     odo, _ = sample_stream(sensors, still_state(), 2.0, dt=0.003)
@@ -494,7 +496,9 @@ def test_sensor_dropouts_produce_none():
     cfg = SensorConfig(odom_dropout_p=0.3, arm_dropout_p=0.2)
     sensors = Sensors(cfg, VEH, seed=2)
     odo, arms = sample_stream(sensors, still_state(), 20.0)
-    due = [o for t, o in odo if abs(t * 100 - round(t * 100)) < 1e-6]   # 2000 sample times
+    lag = cfg.odom_vel_delay_s                       # published that long after taken
+    due = [o for t, o in odo if abs((t - lag) * 100 - round((t - lag) * 100)) < 1e-6]
+    assert len(due) == 2000
     lost = sum(o is None for o in due) / len(due)
     assert lost == pytest.approx(0.3, abs=0.04)
     samples = [a for _, a in arms if a is not None]
@@ -536,7 +540,7 @@ def test_odometry_reports_the_true_state_within_noise():
     for _ in range(100):
         sim.step(np.array([0.5, 0.2]), 0.005)
     st = sim.state()
-    sensors = Sensors(SensorConfig(), VEH, seed=1)
+    sensors = Sensors(SensorConfig(odom_pos_delay_s=0.0, odom_vel_delay_s=0.0), VEH, seed=1)
     f = np.array([0.5, 0.2])
     assert sensors.odometry_due(st.t_s)
     o = sensors.odometry(st.t_s, st, attitude_quaternion(f, st.yaw_rad, VEH.mass_kg))
@@ -548,6 +552,37 @@ def test_odometry_reports_the_true_state_within_noise():
     assert o.yaw_rate_rad_s == pytest.approx(st.yaw_rate_rad_s, abs=0.05)
     tilt = math.atan(np.linalg.norm(f) / (VEH.mass_kg * 9.80665))
     assert quat_tilt(o.q_wb) == pytest.approx(tilt, abs=math.radians(0.5))
+
+
+def test_odometry_lags_the_truth_by_the_estimators_delays():
+    """PX4's EKF2 on motion capture, measured over HIL: the velocity (and attitude, yaw
+    rate) published at t is the truth at t - 8 ms, the position the truth at t - 2 ms; a
+    sample is stamped when published; zero delays publish the truth at once."""
+    cfg = SensorConfig(odom_pos_delay_s=0.002, odom_vel_delay_s=0.008, pos_sigma_m=0.0,
+                       vel_sigma_m_s=0.0, yaw_rate_sigma_rad_s=0.0)
+    sensors = Sensors(cfg, VEH, seed=0)
+    sim = XplorerSim(World("w", (0.0, 0.0), 2.0), VEH, PHYS)
+    got, pos, vel = [], {}, {}
+    for k in range(100):
+        st = sim.state()
+        pos[k], vel[k] = float(st.pos_xy_m[0]), float(st.vel_xy_m_s[0])
+        if sensors.odometry_due(st.t_s):
+            o = sensors.odometry(st.t_s, st, (1.0, 0.0, 0.0, 0.0))
+            if o is not None:
+                got.append((k, st.t_s, o))
+        sim.step(np.array([1.0, 0.0]), 0.002)          # 2 ms steps, accelerating +x
+    assert len(got) >= 15
+    for k, t, o in got:
+        assert o.t_s == pytest.approx(t, abs=1e-9)
+        assert o.vel_enu_m_s[0] == pytest.approx(vel[k - 4], abs=1e-12)     # 8 ms back
+        assert o.pos_enu_m[0] == pytest.approx(pos[k - 1], abs=2e-6)        # 2 ms back
+        assert o.vel_enu_m_s[0] < vel[k] and o.pos_enu_m[0] < pos[k]
+    now = Sensors(dataclasses.replace(cfg, odom_pos_delay_s=0.0, odom_vel_delay_s=0.0),
+                  VEH, seed=0)
+    st = sim.state()
+    o = now.odometry(st.t_s, st, (1.0, 0.0, 0.0, 0.0))
+    assert o.t_s == st.t_s and o.pos_enu_m[0] == float(st.pos_xy_m[0])
+    assert o.vel_enu_m_s[0] == float(st.vel_xy_m_s[0])
 
 
 # --------------------------------------------------------------------------- the plant
@@ -571,19 +606,20 @@ def test_plant_step_is_the_controller_the_sensors_and_the_physics_in_that_order(
         s = sim.state()
         force, torque = pilot.update(s.t_s, s)
         q = attitude_quaternion(force, s.yaw_rad, VEH.mass_kg, g)
+        due = sensors.odometry_due(s.t_s)       # a sample to take or one to publish
         odom, arms = sensors.odometry(s.t_s, s, q), sensors.arm_angles(s.t_s, s)
         sim.step(force, torque)
         out = plant.step()
         assert out.state.t_s == s.t_s and np.array_equal(out.force_world_n, force)
         assert out.torque_z_nm == torque
         assert out.odometry == odom and out.arm_angles == arms
-        assert (out.q_wb is None) == (odom is None)
+        assert (out.q_wb is None) == (not due)
         n_odom += odom is not None
         n_arms += arms is not None
         touching += bool(s.contacts)
     assert np.array_equal(plant.state().pos_xy_m, sim.state().pos_xy_m)
     assert plant.state().yaw_rad == sim.state().yaw_rad
-    assert n_odom == 300 and n_arms > 0               # 3 s at 100 Hz
+    assert n_odom == 300 and n_arms > 0               # 3 s at 100 Hz (the first 8 ms late)
     assert touching                                  # it did reach the wall
 
 
