@@ -18,8 +18,12 @@ guard disc fits there, on the side the vehicle flies): the deepest r / tan(theta
 concave corner of angle theta is out of any guard's reach, so counting it would measure the
 corner, not the navigation. Convex outlines are reachable everywhere; the table shows the
 plain coverage, the reachable share and the coverage of it side by side. It *ends away* from
-the obstacle when its final position is farther than ``AWAY_M`` from every true surface
-(the vehicle's centre sits ~0.2 m off a wall it touches).
+the obstacle when its final position is farther than ``AWAY_M`` from every true surface:
+a give-up returns to the safe point, the last contact stood off ``recover_backoff_m``
+(0.25 m) along its normal, and the vehicle's centre sits 0.20-0.27 m (its reach) off the
+wall it touches, so a safe point lies up to 0.52 m from the outline, a little more at a
+vertex, where the contact's normal is not the nearest surface's. 0.6 m tells that from a
+flight into free space (it was 0.5 m until a safe point at 0.525 m counted as "away").
 
 The table (printed, and with ``--out`` written as markdown with the command line, date,
 code version, library versions and machine) has one row per family and an overall row:
@@ -63,7 +67,7 @@ DEFAULT_OUT = ROOT / "benchmarks" / "results" / "world_suite.md"
 SUCCESS_COVERAGE = 0.95
 SUCCESS_PRECISION = 0.98
 SUCCESS_MEAN_ERROR_M = 0.005
-AWAY_M = 0.5
+AWAY_M = 0.6
 BUDGET_BASE_S = 60.0
 BUDGET_LAPS = 2.0
 

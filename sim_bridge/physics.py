@@ -46,7 +46,7 @@ collide with each other.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -84,6 +84,9 @@ class TrueState:
     yaw_rate_rad_s: float
     arm_bend_rad: np.ndarray      # (n_arms,) relative to the body, CCW positive, rest 0
     contacts: tuple[TrueContact, ...]
+    # (2,) world: the body's acceleration over the last step (what its accelerometer
+    # feels; the guards' contact forces reach it through the arm springs)
+    acc_xy_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
 
 # --------------------------------------------------------------------------- model
@@ -516,6 +519,7 @@ class XplorerSim:
             yaw_rate_rad_s=float(qv[2]),
             arm_bend_rad=qp[3:3 + self.n_arms].copy(),
             contacts=self.contacts(),
+            acc_xy_m_s2=d.qacc[0:2].copy(),
         )
 
     def total_contact_force_world_n(self) -> np.ndarray:

@@ -14,7 +14,12 @@ Odometry (what PX4's EKF, fused with motion capture, publishes): position and ve
 with white noise per horizontal axis, z fixed at the flight height (vz = 0), the
 attitude with a yaw error composed about the world z axis and a roll/pitch error about
 the body axes (``q = qz(dyaw) * q_wb * qxy(droll, dpitch)``), the yaw rate with white
-noise. A dropped sample returns None.
+noise. A dropped sample returns None. With ``accelerometer`` each sample also carries
+the specific force an accelerometer on the body reads, body FLU: ``R^T (a_x, a_y, g)``
+with ``a`` the body's acceleration over the last physics step (the planar model's thrust
+``(Fx, Fy, m g)`` lies along the body z axis, so in free air that reads nothing in the
+body x-y plane; a guard's contact reaches the body through its arm spring, as on the
+real frame), plus a constant bias and white noise per axis.
 
 Arm angles: each arm's TRUE bend (relative to the body, 0 at rest in the physics) plus
 the vehicle's calibrated neutral angle (``VehicleConfig.arm_neutral_deg``, the reading at
@@ -32,7 +37,7 @@ from collections import deque
 import numpy as np
 
 from snamd.config import VehicleConfig
-from snamd.frames import quat_multiply_tuple
+from snamd.frames import quat_multiply_tuple, quat_to_rotmat
 from snamd.types import ArmAngles, Odometry
 
 from .physics import TrueState
@@ -83,7 +88,7 @@ class Sensors:
         self.n_arms = len(vehicle.arm_azimuth_deg)
         ss = np.random.SeedSequence(seed)
         # separate streams: the noise does not depend on the dropout settings
-        s_bias, s_odom, s_odrop, s_arm, s_adrop = ss.spawn(5)
+        s_bias, s_odom, s_odrop, s_arm, s_adrop, s_acc = ss.spawn(6)
         self._rng_odom = np.random.default_rng(s_odom)
         self._rng_odom_drop = np.random.default_rng(s_odrop)
         self._rng_arm = np.random.default_rng(s_arm)
@@ -92,6 +97,10 @@ class Sensors:
             0.0, math.radians(cfg.arm_bias_sigma_deg), self.n_arms)
         self._arm_offset = (np.radians(np.asarray(vehicle.arm_neutral_deg, float))
                             + self.arm_bias_rad).tolist()
+        self._rng_acc = np.random.default_rng(s_acc)
+        self.accel_bias_m_s2 = self._rng_acc.normal(0.0, cfg.accel_bias_sigma_m_s2, 3)
+        self._mass_kg = float(vehicle.mass_kg)
+        self._g = 9.80665
         self._odom_clock = _Clock(cfg.odom_rate_hz)
         self._pos_delay_s = float(cfg.odom_pos_delay_s)
         self._vel_delay_s = float(cfg.odom_vel_delay_s)
@@ -143,6 +152,7 @@ class Sensors:
         # every sample's noise is drawn, dropped or not: the noise of later samples does
         # not depend on the dropout probability
         e = self._rng_odom.standard_normal(8).tolist()
+        acc_noise = self._rng_acc.normal(0.0, self.cfg.accel_sigma_m_s2, 3)
         p = self.cfg.odom_dropout_p
         if p > 0.0 and self._rng_odom_drop.random() < p:
             return None
@@ -159,8 +169,20 @@ class Sensors:
         rate = float(state.yaw_rate_rad_s) + self._sig_rate * e[7]
         nan = math.nan
         o = Odometry(t_s=float(t_s) + self._vel_delay_s, pos_enu_m=(nan, nan, nan),
-                     vel_enu_m_s=vel, q_wb=q, yaw_rate_rad_s=rate)  # type: ignore[arg-type]
+                     vel_enu_m_s=vel, q_wb=q, yaw_rate_rad_s=rate,  # type: ignore[arg-type]
+                     specific_force_body_m_s2=self._specific_force(state, q_wb, acc_noise))
         return o, e[0], e[1]
+
+    def _specific_force(self, state: TrueState, q_wb, noise: np.ndarray
+                        ) -> tuple[float, float, float] | None:
+        """The accelerometer's reading, body FLU: the body's true acceleration less
+        gravity, ``R^T (a_x, a_y, g)``, plus the bias and this sample's ``noise``."""
+        if not self.cfg.accelerometer:
+            return None
+        a = state.acc_xy_m_s2
+        sf = quat_to_rotmat(q_wb).T @ np.array([float(a[0]), float(a[1]), self._g])
+        sf = sf + self.accel_bias_m_s2 + noise
+        return (float(sf[0]), float(sf[1]), float(sf[2]))
 
     def arm_angles(self, t_s: float, state: TrueState) -> ArmAngles | None:
         """Noisy arm angles when due (``arm_rate_hz``), else None."""

@@ -70,7 +70,11 @@ class SensorConfig:
     four arm-angle IMUs. White Gaussian noise; the estimate lags the truth as PX4's EKF2 on
     motion capture does, measured over HIL against the truth on its lockstep clock by
     benchmarks/bench_hil.py (position 2 ms, velocity 8 ms; the attitude and yaw rate, not
-    measured, lag with the velocity). The arm angles do not lag (read off I2C as they are)."""
+    measured, lag with the velocity). With ``accelerometer`` the specific force (PX4's
+    HIGHRES_IMU) rides on each odometry sample, taken with its velocity: white noise five
+    times the HIL accelerometer's (0.02 m/s^2 at 250 Hz) and a calibration bias, no
+    vibration; off by default, as the daemon's ``wrench.residual`` (velocity). The arm
+    angles do not lag (read off I2C as they are)."""
 
     odom_rate_hz: float = num(100.0, 1.0, 1000.0)
     odom_pos_delay_s: float = num(0.002, 0.0, 0.5,
@@ -84,6 +88,9 @@ class SensorConfig:
     tilt_sigma_deg: float = num(0.1, 0.0, 30.0, "roll and pitch, each")
     yaw_rate_sigma_rad_s: float = num(0.01, 0.0, 5.0)
     odom_dropout_p: float = num(0.0, 0.0, 1.0, "probability a sample is lost")
+    accelerometer: bool = False          # the odometry carries PX4's HIGHRES_IMU specific force
+    accel_sigma_m_s2: float = num(0.1, 0.0, 10.0, "white noise per axis and sample")
+    accel_bias_sigma_m_s2: float = num(0.03, 0.0, 2.0, "constant bias per axis, drawn once")
     arm_rate_hz: float = num(100.0, 1.0, 1000.0)
     arm_sigma_deg: float = num(0.3, 0.0, 30.0, "white noise per sample")
     arm_bias_sigma_deg: float = num(0.5, 0.0, 30.0, "constant bias per arm, drawn once")

@@ -107,6 +107,10 @@ class WrenchConfig:
     """External planar force estimation (see snamd/wrench.py for the physics)."""
 
     source: str = choice("fused", ("fused", "odometry", "arms"))
+    residual: str = choice("velocity", ("velocity", "accelerometer"),
+                           "the odometry term: velocity = differentiate the estimated "
+                           "velocity (thesis); accelerometer = the autopilot's specific force "
+                           "when its odometry carries one, else the velocity's difference")
     gravity_m_s2: float = num(9.80665, 9.0, 10.5)
     accel_lowpass_hz: float = num(8.0, 0.1, 50.0, "on the differentiated velocity")
     odom_sigma_n: float = num(0.35, 1e-3, 20.0, "odometry residual noise, per axis")

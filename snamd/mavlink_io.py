@@ -51,6 +51,11 @@ What real PX4 (v1.15.2 SITL) showed, and what the link does about it:
   denied arming a few times.
 * ``connect`` is cancellable at once (a SIGTERM while no autopilot answers must not wait
   out the connect timeout).
+* PX4's estimated velocity is too noisy to differentiate into a contact force (on SIH it
+  disagreed with the change of its position by 0.2-0.4 m/s and read false contacts in free
+  air), so the link also follows HIGHRES_IMU (MAVSDK's ``imu``; PX4 streams it at 50 Hz on
+  an onboard link): its specific force rides on each Odometry while fresh, and the wrench
+  estimate reads the contact force from it (snamd/wrench.py).
 
 What the ground station is told: :class:`StatusTextSender` sends snamd's mission texts
 (:mod:`snamd.ground_texts`) as STATUSTEXT through MAVSDK's ServerUtility plugin, from
@@ -139,9 +144,14 @@ def landed_from_mavsdk(ls) -> Landed:
 # ---------------------------------------------------------------- frames (pure, tested)
 
 def odometry_from_px4(t_s: float, pos_ned_m, vel_ned_m_s, q_ned_frd, rates_frd_rad_s,
-                      ground_z_ned_m: float) -> Odometry:
-    """PX4 local position/velocity (NED), attitude (NED->FRD) and body rates (FRD) ->
-    the core's Odometry (ENU/FLU, z = height above the on-ground z at arming)."""
+                      ground_z_ned_m: float, accel_frd_m_s2=None) -> Odometry:
+    """PX4 local position/velocity (NED), attitude (NED->FRD), body rates (FRD) and,
+    where given, the accelerometer's specific force (FRD, HIGHRES_IMU: -g on z hovering)
+    -> the core's Odometry (ENU/FLU, z = height above the on-ground z at arming)."""
+    sf = None
+    if accel_frd_m_s2 is not None:
+        a = frd_to_flu(np.asarray(accel_frd_m_s2, float))
+        sf = (float(a[0]), float(a[1]), float(a[2]))
     n, e, d = (float(v) for v in pos_ned_m)
     pos = ned_to_enu((n, e, d - ground_z_ned_m))       # z: height above the ground
     vel = ned_to_enu(np.asarray(vel_ned_m_s, float))
@@ -149,7 +159,8 @@ def odometry_from_px4(t_s: float, pos_ned_m, vel_ned_m_s, q_ned_frd, rates_frd_r
     return Odometry(t_s, (float(pos[0]), float(pos[1]), float(pos[2])),
                     (float(vel[0]), float(vel[1]), float(vel[2])),
                     (float(q[0]), float(q[1]), float(q[2]), float(q[3])),
-                    float(frd_to_flu(np.asarray(rates_frd_rad_s, float))[2]))
+                    float(frd_to_flu(np.asarray(rates_frd_rad_s, float))[2]),
+                    specific_force_body_m_s2=sf)
 
 
 @dataclass(frozen=True)
@@ -208,6 +219,9 @@ def armable_from_sys_status(health: int) -> bool:
 
 # ---------------------------------------------------------------- telemetry snapshot
 
+IMU_FRESH_S = 0.1   # an accelerometer sample older than this is not used (HIGHRES_IMU: 50 Hz)
+
+
 @dataclass
 class Telemetry:
     """The newest of each stream, with the monotonic time it arrived."""
@@ -219,6 +233,8 @@ class Telemetry:
     t_att_s: float = -math.inf
     t_att_px4_s: float | None = None   # PX4's own time of that sample (time_boot_ms)
     rates_frd_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    accel_frd_m_s2: tuple[float, float, float] | None = None   # HIGHRES_IMU specific force
+    t_imu_s: float = -math.inf
     armed: bool = False
     mode: Mode = Mode.UNKNOWN
     landed: Landed = Landed.UNKNOWN
@@ -315,7 +331,8 @@ class MavlinkLink:
         second), which measurably delayed the control loop's ticks. Mode changes, which the
         daemon reacts to, are handed to the loop with ``call_soon_threadsafe``."""
         t = self.telemetry
-        for name in ("set_rate_position_velocity_ned", "set_rate_attitude_quaternion"):
+        for name in ("set_rate_position_velocity_ned", "set_rate_attitude_quaternion",
+                     "set_rate_imu"):
             try:
                 await getattr(t, name)(self.rate_hz)
             except Exception as e:  # PX4 may refuse a rate; the default rate may still do
@@ -325,6 +342,7 @@ class MavlinkLink:
         for sub, fn in (("subscribe_position_velocity_ned", self._on_posvel),
                         ("subscribe_attitude_quaternion", self._on_att),
                         ("subscribe_attitude_angular_velocity_body", self._on_rates),
+                        ("subscribe_imu", self._on_imu),
                         ("subscribe_armed", self._on_armed),
                         ("subscribe_flight_mode", self._on_mode),
                         ("subscribe_landed_state", self._on_landed),
@@ -372,6 +390,12 @@ class MavlinkLink:
     def _on_rates(self, r) -> None:
         self.tel.rates_frd_rad_s = (float(r.roll_rad_s), float(r.pitch_rad_s),
                                     float(r.yaw_rad_s))
+
+    def _on_imu(self, imu) -> None:
+        a = imu.acceleration_frd
+        self.tel.accel_frd_m_s2 = (float(a.forward_m_s2), float(a.right_m_s2),
+                                   float(a.down_m_s2))
+        self.tel.t_imu_s = self.clock()
 
     def _on_armed(self, armed) -> None:
         armed = bool(armed)
@@ -443,15 +467,19 @@ class MavlinkLink:
         return self.ground_z_ned_m
 
     def odometry(self, t_s: float) -> Odometry | None:
-        """The newest sample as core Odometry stamped ``t_s`` (None before the first).
+        """The newest sample as core Odometry stamped ``t_s`` (None before the first),
+        with the newest accelerometer sample if it is fresh (``IMU_FRESH_S``).
 
         The caller checks ``odometry_age_s`` and ``Odometry.is_finite``."""
         tel = self.tel
         if tel.pos_ned_m is None or tel.q_ned_frd is None:
             return None
         gz = self.ground_z_ned_m if self.ground_z_ned_m is not None else 0.0
+        accel = tel.accel_frd_m_s2
+        if accel is not None and self.clock() - tel.t_imu_s > IMU_FRESH_S:
+            accel = None
         return odometry_from_px4(t_s, tel.pos_ned_m, tel.vel_ned_m_s, tel.q_ned_frd,
-                                 tel.rates_frd_rad_s, gz)
+                                 tel.rates_frd_rad_s, gz, accel)
 
     def odometry_age_s(self) -> float:
         return self.clock() - min(self.tel.t_pos_s, self.tel.t_att_s)

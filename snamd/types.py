@@ -105,6 +105,11 @@ class Odometry:
 
     ``q_wb`` is the attitude quaternion (w, x, y, z) rotating body FLU vectors into world
     ENU. ``yaw_rate_rad_s`` is the body z rate (counter-clockwise positive).
+    ``specific_force_body_m_s2``: what the autopilot's accelerometer reads, body FLU
+    (non-gravitational force per mass: +g on z when hovering level), or None when the
+    autopilot sends none; the external force estimate prefers it to differentiating the
+    velocity (snamd/wrench.py). It is not part of :meth:`is_finite`: a bad accelerometer
+    sample only makes the estimate fall back to the velocity.
     """
 
     t_s: float
@@ -112,6 +117,7 @@ class Odometry:
     vel_enu_m_s: tuple[float, float, float]
     q_wb: tuple[float, float, float, float]
     yaw_rate_rad_s: float
+    specific_force_body_m_s2: tuple[float, float, float] | None = None
 
     def is_finite(self) -> bool:
         vals = (*self.pos_enu_m, *self.vel_enu_m_s, *self.q_wb, self.yaw_rate_rad_s, self.t_s)

@@ -5,7 +5,16 @@ front pushes the vehicle backwards, so head-on contact reads ``f_body_n[0] < 0``
 machine turns that into the contact normal ``C_n`` (the body side the obstacle is on) as
 ``C_n = -sign(f)``; see snamd/fsm.py.
 
-1. **Odometry residual** (the estimator of the thesis' lab): Newton in the world frame,
+1. **Odometry residual**. With ``WrenchConfig.residual: accelerometer`` and an autopilot
+   that sends its accelerometer (PX4's HIGHRES_IMU, ``Odometry.specific_force_body_m_s2``)
+   the residual is the specific force itself: thrust acts along the body z axis, so the
+   body x-y specific force times the mass *is* the external force
+   (:func:`specific_force_residual_world_n`). That is the choice for an estimator whose
+   velocity is noisy: on PX4's SIH (GNSS) it disagreed with the change of its position by
+   0.2-0.4 m/s, and differentiated that read false contacts in free air. The default
+   (``velocity``; the thesis' lab, and what every mission figure in the README was flown
+   with: on motion capture PX4's velocity is clean to 1.3 mm/s) is Newton in the world
+   frame,
    ``m a = T R e3 - m g e3 + f_ext``, so ``f_ext = m a - T R e3 + m g e3``. With altitude held,
    the thrust magnitude follows from the vertical balance ``T (R e3)_z = m (g + a_z)``, and
    the horizontal thrust is ``T (R e3)_xy``: the tilt the autopilot flies is what carries the
@@ -48,7 +57,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from .config_schema import VehicleConfig, WrenchConfig
-from .frames import rot_body_to_world, thrust_axis_world, yaw_from_quat
+from .frames import quat_to_rotmat, rot_body_to_world, thrust_axis_world, yaw_from_quat
 from .types import ArmAngles, Odometry
 from .vehicle import VehicleGeometry
 
@@ -149,16 +158,39 @@ def arm_spring_forces(geom: VehicleGeometry, bend_rad: np.ndarray, cfg: WrenchCo
                      int(ok.sum()))
 
 
+def specific_force_residual_world_n(mass_kg: float, q_wb,
+                                    specific_force_body_m_s2) -> np.ndarray | None:
+    """External horizontal force (world, N) from one accelerometer sample, or None.
+
+    The rotors push along the body z axis only, so whatever the accelerometer reads in the
+    body x-y plane is the rest of the non-gravitational force: ``m f_xy = F_ext,body_xy``
+    (contact, friction, rotor drag), with no thrust model, no tilt estimate and no
+    differentiation. Taking the external force as horizontal in the world (a wall's normal
+    force and sliding friction along it; the vertical friction of a guard sliding on a
+    wall is small), ``F_body_xy = (R^T)_xy,xy F_world_xy``, a 2x2 system that is well
+    conditioned below 60 deg of tilt (beyond it the vehicle is in a fault anyway)."""
+    sf = np.asarray(specific_force_body_m_s2, float)
+    if sf.shape != (3,) or not np.all(np.isfinite(sf)):
+        return None
+    r_top = quat_to_rotmat(q_wb)[:2, :2]          # world xy from body xy
+    if abs(float(np.linalg.det(r_top))) < 0.25:
+        return None
+    return np.linalg.solve(r_top.T, mass_kg * sf[:2])
+
+
 class OdometryResidual:
-    """f_ext (world, horizontal) = m a - T (R e3)_xy, from consecutive odometry samples."""
+    """f_ext (world, horizontal): the accelerometer's specific force, else m a - T (R e3)_xy
+    from consecutive odometry samples (``WrenchConfig.residual``)."""
 
     def __init__(self, mass_kg: float, cfg: WrenchConfig):
         self.m = mass_kg
         self.g = cfg.gravity_m_s2
         self.fc_hz = cfg.accel_lowpass_hz
+        self.use_accelerometer = cfg.residual == "accelerometer"
         self._prev: Odometry | None = None
         self._axis_prev: np.ndarray | None = None
         self._f: np.ndarray | None = None
+        self.last_kind: str | None = None      # "accelerometer" / "velocity": the last term
 
     def reset(self) -> None:
         self._prev, self._f, self._axis_prev = None, None, None
@@ -168,17 +200,40 @@ class OdometryResidual:
         return self.m * (self.g + a_z) * np.asarray(axis[:2]) / tz
 
     def update(self, odom: Odometry) -> np.ndarray | None:
-        """New residual (world, N) or None until two distinct samples were seen."""
+        """New residual (world, N) or None until there is something to tell."""
         prev = self._prev
         if prev is not None and odom.t_s <= prev.t_s:
-            return self._f            # same sample again: nothing new to differentiate
+            return self._f            # same sample again: nothing new
         self._prev = odom
-        if prev is None:
-            return None
-        dt = odom.t_s - prev.t_s
-        if dt > 0.5:                  # a gap: restart the difference, keep the filter
-            self._axis_prev = None
-            return self._f
+        dt = None if prev is None else odom.t_s - prev.t_s
+        f = None
+        if self.use_accelerometer and odom.specific_force_body_m_s2 is not None:
+            f = specific_force_residual_world_n(self.m, odom.q_wb,
+                                                odom.specific_force_body_m_s2)
+            if f is not None:
+                self.last_kind = "accelerometer"
+                self._axis_prev = None
+        if f is None:
+            if dt is None:
+                return None
+            if dt > 0.5:              # a gap: restart the difference, keep the filter
+                self._axis_prev = None
+                return self._f
+            f = self._velocity_residual(odom, prev, dt)
+            self.last_kind = "velocity"
+        # the low-pass starts from "no external force": a mission starts hovering in free
+        # air, and the first difference (taken before the sample clock and the autopilot's
+        # setpoint response have settled) is the noisiest of all - taken raw it once read
+        # 1.9 N at the second tick and started a traversal of a wall that was not there
+        f_prev = np.zeros(2) if self._f is None else self._f
+        dt_f = 0.02 if dt is None or dt > 0.5 else dt
+        alpha = 1.0 - math.exp(-2.0 * math.pi * self.fc_hz * dt_f)
+        self._f = f_prev + alpha * (f - f_prev)
+        return self._f
+
+    def _velocity_residual(self, odom: Odometry, prev: Odometry, dt: float) -> np.ndarray:
+        """``m a - T (R e3)_xy``: ``a`` is the mean acceleration between the two samples,
+        so the thrust is averaged over the same interval (trapezoid)."""
         a = (np.asarray(odom.vel_enu_m_s) - np.asarray(prev.vel_enu_m_s)) / dt
         axis_now, axis_prev = thrust_axis_world(odom.q_wb), self._axis_prev
         if axis_prev is None:
@@ -186,15 +241,7 @@ class OdometryResidual:
         self._axis_prev = axis_now
         thrust = 0.5 * (self._thrust_from_axis(axis_now, a[2])
                         + self._thrust_from_axis(axis_prev, a[2]))
-        f = self.m * a[:2] - thrust
-        # the low-pass starts from "no external force": a mission starts hovering in free
-        # air, and the first difference (taken before the sample clock and the autopilot's
-        # setpoint response have settled) is the noisiest of all - taken raw it once read
-        # 1.9 N at the second tick and started a traversal of a wall that was not there
-        f_prev = np.zeros(2) if self._f is None else self._f
-        alpha = 1.0 - math.exp(-2.0 * math.pi * self.fc_hz * dt)
-        self._f = f_prev + alpha * (f - f_prev)
-        return self._f
+        return self.m * a[:2] - thrust
 
 
 class WrenchEstimator:

@@ -236,7 +236,7 @@ def _one_line(e: pytest.ExceptionInfo) -> str:
 ERRORS = [
     # (data, the dotted key the message starts with, what must be named as allowed)
     ({"bogus": 1}, "bogus", "allowed: profile, vehicle, thresholds"),
-    ({"wrench": {"bogus": 1}}, "wrench.bogus", "allowed: source, gravity_m_s2"),
+    ({"wrench": {"bogus": 1}}, "wrench.bogus", "allowed: source, residual, gravity_m_s2"),
     ({"vehicle": {"arm_stiffnes_nm_rad": 1.0}}, "vehicle.arm_stiffnes_nm_rad",
      "arm_stiffness_nm_rad"),
     ({"thresholds": {"f_contact_n": 100}}, "thresholds.f_contact_n", "[0.05, 50]"),

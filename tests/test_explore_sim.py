@@ -35,7 +35,9 @@ def test_a_room_is_explored_in_lock_step(tmp_path):
     room = res.metrics["room"]
     assert room["obstacles_missed"] == 0
     walls, box = room["walls"], room["obstacles"][0]
-    assert walls["coverage"] >= 0.85 and box["coverage"] >= 0.95
+    # issue 12's per-obstacle bar (90 %): seeds 0-4 read box coverage 93.3, 100, 100, 97.5
+    # and 100 % once the odometry lags as PX4's does (2 ms position, 8 ms velocity)
+    assert walls["coverage"] >= 0.85 and box["coverage"] >= 0.90
     for part in (walls, box):
         assert part["precision"] >= 0.98 and part["mean_error_m"] <= 0.005
     assert room["grid_agreement"] >= 0.97

@@ -878,3 +878,13 @@ async def test_sender_logs_a_refused_text_once_and_goes_on(caplog):
         task.cancel()
     assert sender.failed == 3
     assert sum("CONNECTION_ERROR" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_accelerometer_frd_to_the_cores_flu_specific_force():
+    """HIGHRES_IMU reads the specific force in FRD: hovering level that is -g on z (down);
+    a push from the left (+y FLU) reads -y in FRD (right)."""
+    odo = odometry_from_px4(0, (0, 0, 0), (0, 0, 0), (1, 0, 0, 0), (0, 0, 0), 0.0,
+                            (0.25, -0.5, -9.81))
+    assert odo.specific_force_body_m_s2 == pytest.approx((0.25, 0.5, 9.81))
+    assert odometry_from_px4(0, (0, 0, 0), (0, 0, 0), (1, 0, 0, 0), (0, 0, 0),
+                             0.0).specific_force_body_m_s2 is None

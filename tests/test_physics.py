@@ -634,3 +634,37 @@ def test_a_grounded_plant_is_not_flown_and_stays_put():
         assert np.array_equal(out.force_world_n, np.zeros(2)) and out.torque_z_nm == 0.0
     assert np.array_equal(plant.state().pos_xy_m, p0)
     assert plant.controller.vel_sp_m_s == (0.0, 0.0)   # its controller never ran
+
+
+def test_the_accelerometer_reads_the_bodys_acceleration_less_gravity_in_the_body_frame():
+    """``R^T (a_x, a_y, g)`` in FLU: level and still it reads g up; the planar model's
+    thrust lies along the body z axis, so in free air (a = F / m) the body x-y reading is
+    zero however the vehicle leans; no motion: bias and noise only."""
+    from sim_bridge.physics import TrueState
+    from snamd.frames import quat_from_thrust_axis_and_yaw, quat_to_rotmat
+    cfg = SensorConfig(odom_pos_delay_s=0.0, odom_vel_delay_s=0.0, accelerometer=True,
+                       accel_sigma_m_s2=0.0, accel_bias_sigma_m_s2=0.0)
+    m, g = VEH.mass_kg, 9.80665
+    thrust = np.array([0.8, -0.3, m * g])        # the autopilot accelerating the vehicle
+    yaw = 0.7
+    q = tuple(float(c) for c in quat_from_thrust_axis_and_yaw(thrust, yaw))
+    st = TrueState(0.0, np.zeros(2), np.zeros(2), yaw, 0.0, np.zeros(4), (),
+                   acc_xy_m_s2=thrust[:2] / m)
+    o = Sensors(cfg, VEH, seed=0).odometry(0.0, st, q)
+    assert o.specific_force_body_m_s2 == pytest.approx(
+        (0.0, 0.0, float(np.linalg.norm(thrust)) / m), abs=1e-12)
+    pushed = dataclasses.replace(st, acc_xy_m_s2=np.zeros(2))   # held by a wall
+    o = Sensors(cfg, VEH, seed=0).odometry(0.0, pushed, q)
+    want = quat_to_rotmat(q).T @ np.array([0.0, 0.0, g])
+    assert o.specific_force_body_m_s2 == pytest.approx(tuple(want), abs=1e-12)
+    level = (1.0, 0.0, 0.0, 0.0)
+    still = dataclasses.replace(st, acc_xy_m_s2=np.zeros(2))
+    noisy = Sensors(SensorConfig(odom_pos_delay_s=0.0, odom_vel_delay_s=0.0,
+                                 accelerometer=True), VEH, seed=3)
+    xy = np.array([noisy.odometry(k * 0.01, dataclasses.replace(still, t_s=k * 0.01), level)
+                   .specific_force_body_m_s2[:2] for k in range(2000)])
+    assert np.abs(xy.mean(axis=0) - noisy.accel_bias_m_s2[:2]).max() < 0.01
+    assert xy.std(axis=0) == pytest.approx([0.1, 0.1], rel=0.1)
+    off = Sensors(SensorConfig(odom_vel_delay_s=0.0), VEH, seed=0)       # the default
+    assert off.odometry(0.0, st, q).specific_force_body_m_s2 is None
+

@@ -121,7 +121,9 @@ def test_snamd_arms_after_readiness_and_flies_free_air_on_sih(px4_build, tmp_pat
     0.50 / 0.71 N, max 0.60 / 0.78 N in the two runs analysed, and a false contact in one
     run of six (18.5 s into the mission); a CI run read p50 0.69 N: the
     estimate is not yet honest against PX4's estimator (issue 11, item 4), so the contact
-    itself is not asserted here, only that the force sits well below f_0 most of the time."""
+    itself is not asserted here, only that the force sits well below f_0 most of the time.
+    PX4's accelerometer (``wrench.residual: accelerometer``) is no cleaner on SIH
+    (docs/px4-sitl.md); that its stream reaches the core is asserted."""
     r = fly(px4_build, tmp_path / "m", max_time_s=25.0, user_config=PX4_FLIGHT_CONFIG)
     text = "\n".join(r.daemon_lines)
     assert r.rc == 0, text[-2000:]
@@ -136,6 +138,13 @@ def test_snamd_arms_after_readiness_and_flies_free_air_on_sih(px4_build, tmp_pat
     assert force["p50_n"] < 1.5
     metrics = json.loads((r.out / "metrics.json").read_text())
     assert metrics["end_action"] == "hold", metrics
+    # PX4's HIGHRES_IMU reaches the core (wrench.residual: accelerometer reads it): hovering,
+    # the specific force is g up in FLU (SIH: 9.80 m/s^2 mean over 2001 samples)
+    from snamd.recorder import read_recording
+    sf = np.array([s.odom.specific_force_body_m_s2 for s in read_recording(
+        r.out / "recording.mcap").steps if s.odom is not None
+        and s.odom.specific_force_body_m_s2 is not None])
+    assert len(sf) > 200 and abs(float(np.median(sf[:, 2])) - G_M_S2) < 1.0, sf[:5]
 
 
 # ------------------------------------------------------------ HIL: our physics as PX4's world

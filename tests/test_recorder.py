@@ -99,7 +99,8 @@ def test_round_trip_is_bit_exact_including_non_finite_values(tmp_path: Path) -> 
     path = tmp_path / "flight.mcap"
     rec = record_n(path, 50)
     nan_odom = Odometry(1.01, (math.nan, math.inf, -math.inf), (0.0, 0.0, 0.0),
-                        (1.0, 0.0, 0.0, 0.0), math.nan)
+                        (1.0, 0.0, 0.0, 0.0), math.nan,
+                        specific_force_body_m_s2=(0.1, math.nan, 9.81))
     _, _, _, out = make_step(2)
     rec.record_step(1.01, nan_odom, None, True, out)
     rec.record_stop(1.02, EndReason.STOPPED)
@@ -127,6 +128,9 @@ def test_round_trip_is_bit_exact_including_non_finite_values(tmp_path: Path) -> 
     o = steps[50].odom
     assert math.isnan(o.pos_enu_m[0]) and o.pos_enu_m[1:] == (math.inf, -math.inf)
     assert math.isnan(o.yaw_rate_rad_s)
+    sf = o.specific_force_body_m_s2            # the accelerometer survives, NaN and all
+    assert sf is not None and sf[0] == 0.1 and math.isnan(sf[1]) and sf[2] == 9.81
+    assert steps[0].odom.specific_force_body_m_s2 is None
     assert math.copysign(1.0, steps[0].odom.pos_enu_m[1]) == -1.0   # -0.0 survives
     assert steps[3].odom.pos_enu_m[0] == 0.1 * 3 + 1e-17
     assert steps[1].arms is not None and steps[1].arms.angle_rad[3] == 5e-324

@@ -12,13 +12,14 @@ by fixed-point iteration; using the rest tangent instead would misstate a 1 N fo
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from snamd.config import VehicleConfig, WrenchConfig
-from snamd.frames import quat_from_thrust_axis_and_yaw, rot_body_to_world
+from snamd.frames import quat_from_thrust_axis_and_yaw, quat_to_rotmat, rot_body_to_world
 from snamd.types import ArmAngles, Odometry
 from snamd.vehicle import VehicleGeometry, unit
 from snamd.wrench import OdometryResidual, WrenchEstimator, arm_bends_rad, arm_spring_forces
@@ -542,3 +543,82 @@ def test_concave_corner_odometry_residual_is_exact():
 def test_concave_corner_fused_estimate_is_the_total_force():
     x, f = _corner_run(WrenchConfig())
     np.testing.assert_allclose(x, f, atol=0.1)
+
+
+# --------------------------------------------------------------- (d) the accelerometer term
+
+
+def odom_with_accel(t: float, vel_w, thrust_w, yaw: float, f_ext_xy) -> Odometry:
+    """Odometry whose accelerometer reads what one at the CG would: the specific force
+    ``R^T (T + F_ext) / m`` in the body frame (FLU), the external force horizontal."""
+    o = odom(t, vel_w, thrust_w, yaw)
+    r = quat_to_rotmat(o.q_wb)
+    sf = r.T @ ((np.asarray(thrust_w, float) + np.array([*f_ext_xy, 0.0])) / M)
+    return dataclasses.replace(o, specific_force_body_m_s2=tuple(float(c) for c in sf))
+
+
+@pytest.mark.parametrize("yaw", [0.0, 1.0, 4.0])
+@pytest.mark.parametrize("tilt_xy", [(0.0, 0.0), (2.5, -1.5), (-4.0, 3.0)])
+def test_the_accelerometer_term_is_the_external_force_at_any_tilt_and_heading(yaw, tilt_xy):
+    """The rotors push along the body z axis only: whatever the accelerometer reads in the
+    body x-y plane, times the mass, is the external force (up to 24 deg of tilt here)."""
+    f_ext = np.array([-1.3, 0.6])
+    thrust = np.array([*tilt_xy, M * G])
+    res = OdometryResidual(M, WrenchConfig(residual="accelerometer"))
+    for k in range(40):                  # the velocity says nothing here: it stays 0
+        r = res.update(odom_with_accel(k * 0.02, (0.0, 0.0, 0.0), thrust, yaw, f_ext))
+    np.testing.assert_allclose(r, f_ext, atol=1e-3)
+    assert res.last_kind == "accelerometer"
+
+
+def test_a_noisy_estimated_velocity_reads_no_force_through_the_accelerometer():
+    """PX4's SIH estimate: its velocity wanders by 0.2-0.4 m/s against the change of its
+    position. Differentiated, that reads forces far above f_0 = 1.5 N in free air; the
+    accelerometer (0.1 m/s^2 of noise: 0.12 N a sample) does not."""
+    rng = np.random.default_rng(11)
+    worst = {}
+    for residual in ("velocity", "accelerometer"):
+        est = WrenchEstimator(VehicleConfig(has_arm_sensors=False),
+                              WrenchConfig(residual=residual))
+        rng = np.random.default_rng(11)
+        peak = 0.0
+        for k in range(3000):                              # 60 s at 50 Hz, hovering
+            t = k * 0.02
+            vel = rng.normal(0.0, 0.05, 3)                 # per-sample noise of PX4's SIH
+            o = odom_with_accel(t, vel, hover_thrust((0.0, 0.0)), 0.3, (0.0, 0.0))
+            sf = np.asarray(o.specific_force_body_m_s2) + rng.normal(0.0, 0.1, 3)
+            o = dataclasses.replace(o, specific_force_body_m_s2=tuple(sf.tolist()))
+            x, _, _ = est.update(t, o, None)
+            peak = max(peak, float(np.abs(x).max()))
+        worst[residual] = peak
+    assert worst["velocity"] > 1.5, worst          # the false contact SIH showed
+    assert worst["accelerometer"] < 0.5, worst      # a third of f_0
+
+
+def test_a_bad_accelerometer_sample_falls_back_to_the_velocity():
+    """NaN from the accelerometer (or none at all) must not blank the estimate: the
+    velocity's difference speaks for those ticks."""
+    f_ext = np.array([0.8, -0.5])
+    res = OdometryResidual(M, WrenchConfig(residual="accelerometer"))
+    thrust = hover_thrust((0.0, 0.0))
+    for k in range(60):
+        t = k * 0.02
+        v_xy = f_ext * t / M
+        o = odom_with_accel(t, (*v_xy, 0.0), thrust, 0.5, f_ext)
+        if k % 2:
+            o = dataclasses.replace(o, specific_force_body_m_s2=(math.nan, 0.0, G))
+        r = res.update(o)
+        if k % 2:
+            assert res.last_kind == "velocity"
+    np.testing.assert_allclose(r, f_ext, atol=1e-6)
+
+
+def test_the_velocity_residual_setting_ignores_the_accelerometer():
+    """``residual: velocity`` (the default, the thesis' lab): an accelerometer that lies
+    changes nothing."""
+    res = OdometryResidual(M, WrenchConfig(residual="velocity"))
+    for k in range(60):
+        r = res.update(odom_with_accel(k * 0.02, (0.0, 0.0, 0.0), hover_thrust((0.0, 0.0)),
+                                       0.0, (5.0, 5.0)))
+    np.testing.assert_allclose(r, [0.0, 0.0], atol=1e-12)
+    assert res.last_kind == "velocity"

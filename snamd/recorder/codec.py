@@ -18,7 +18,8 @@ carries a ``seq`` (per topic) so a step can refer to its inputs. Topics:
   ``vehicle.arm_neutral_deg`` actually flown), ``world``, ``start_wall_time_unix_s``,
   ``start_wall_time_iso`` and whatever the caller's ``meta`` adds (e.g. ``seed``).
 * ``/snamd/odometry`` (``snamd.Odometry``): ``seq, t_s, pos_enu_m, vel_enu_m_s, q_wb,
-  yaw_rate_rad_s``; written when the sample differs from the last one written.
+  yaw_rate_rad_s`` and ``specific_force_body_m_s2`` (absent or null: no accelerometer);
+  written when the sample differs from the last one written.
 * ``/snamd/arms`` (``snamd.ArmAngles``): ``seq, t_s, angle_rad`` (null = missing sensor);
   absent for a tick whose arms were None; written when it differs from the last one.
 * ``/snamd/step`` (``snamd.Step``), one per ``Core.step``: ``seq, t_s, armed, odom_seq,
@@ -172,10 +173,11 @@ def _opt(schema: dict[str, Any]) -> dict[str, Any]:
     return {"anyOf": [schema, {"type": "null"}]}
 
 
-def _obj(title: str, props: dict[str, Any], desc: str = "") -> dict[str, Any]:
+def _obj(title: str, props: dict[str, Any], desc: str = "",
+         optional: tuple[str, ...] = ()) -> dict[str, Any]:
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title,
             "description": desc, "type": "object", "properties": props,
-            "required": list(props)}
+            "required": [k for k in props if k not in optional]}
 
 
 _SETPOINT = {"type": "object", "properties": {
@@ -199,8 +201,9 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
                        "start_wall_time_iso": {"type": "string"}}}),
     T_ODOM: ("snamd.Odometry", _obj("snamd.Odometry", {
         "seq": _INT, "t_s": _NUM, "pos_enu_m": _vec(3), "vel_enu_m_s": _vec(3),
-        "q_wb": _vec(4, "w, x, y, z: body FLU -> world ENU"), "yaw_rate_rad_s": _NUM},
-        "core input: vehicle state in ENU/FLU")),
+        "q_wb": _vec(4, "w, x, y, z: body FLU -> world ENU"), "yaw_rate_rad_s": _NUM,
+        "specific_force_body_m_s2": _opt(_vec(3, "accelerometer, body FLU"))},
+        "core input: vehicle state in ENU/FLU", optional=("specific_force_body_m_s2",))),
     T_ARMS: ("snamd.ArmAngles", _obj("snamd.ArmAngles", {
         "seq": _INT, "t_s": _NUM,
         "angle_rad": {"type": "array", "items": _opt(_NUM),
@@ -232,8 +235,12 @@ TOPICS = tuple(SCHEMAS)
 
 def encode_odometry(odom: Odometry) -> dict[str, Any]:
     """The ``snamd.Odometry`` fields but ``seq`` (the writer numbers inputs)."""
-    return {"t_s": odom.t_s, "pos_enu_m": odom.pos_enu_m, "vel_enu_m_s": odom.vel_enu_m_s,
-            "q_wb": odom.q_wb, "yaw_rate_rad_s": odom.yaw_rate_rad_s}
+    d: dict[str, Any] = {"t_s": odom.t_s, "pos_enu_m": odom.pos_enu_m,
+                         "vel_enu_m_s": odom.vel_enu_m_s, "q_wb": odom.q_wb,
+                         "yaw_rate_rad_s": odom.yaw_rate_rad_s}
+    if odom.specific_force_body_m_s2 is not None:
+        d["specific_force_body_m_s2"] = odom.specific_force_body_m_s2
+    return d
 
 
 def encode_arm_angles(arms: ArmAngles) -> dict[str, Any]:
@@ -269,7 +276,9 @@ def decode_odometry(d: dict) -> Odometry:
     return Odometry(t_s=decode_number(d["t_s"]),
                     pos_enu_m=_nt(d["pos_enu_m"]),  # type: ignore[arg-type]
                     vel_enu_m_s=_nt(d["vel_enu_m_s"]), q_wb=_nt(d["q_wb"]),  # type: ignore
-                    yaw_rate_rad_s=decode_number(d["yaw_rate_rad_s"]))
+                    yaw_rate_rad_s=decode_number(d["yaw_rate_rad_s"]),
+                    specific_force_body_m_s2=(None if d.get("specific_force_body_m_s2") is None
+                                              else _nt(d["specific_force_body_m_s2"])))
 
 
 def decode_arm_angles(d: dict) -> ArmAngles:
