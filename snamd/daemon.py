@@ -91,8 +91,10 @@ class Daemon:
             self.d = dataclasses.replace(self.d, missions=1)
         self.clock = clock
         self.notifier = notifier if notifier is not None else SdNotifier()
-        self.link = link or MavlinkLink(self.d.connection, rate_hz=self.d.telemetry_rate_hz,
-                                        clock=clock, mc_yaw_p=self.d.px4_mc_yaw_p)
+        self.link = link or MavlinkLink(
+            self.d.connection, rate_hz=self.d.telemetry_rate_hz, clock=clock,
+            mc_yaw_p=self.d.px4_mc_yaw_p,
+            imu=fc.snam.wrench.residual == "accelerometer")
         self.arm_source = arm_source
         self.stop_reason: str | None = None
         self._stop_event: asyncio.Event | None = None   # set with stop_reason (made in run())

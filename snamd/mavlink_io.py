@@ -53,9 +53,11 @@ What real PX4 (v1.15.2 SITL) showed, and what the link does about it:
   out the connect timeout).
 * PX4's estimated velocity is too noisy to differentiate into a contact force (on SIH it
   disagreed with the change of its position by 0.2-0.4 m/s and read false contacts in free
-  air), so the link also follows HIGHRES_IMU (MAVSDK's ``imu``; PX4 streams it at 50 Hz on
-  an onboard link): its specific force rides on each Odometry while fresh, and the wrench
-  estimate reads the contact force from it (snamd/wrench.py).
+  air). With ``imu`` (the daemon sets it for ``wrench.residual: accelerometer``) the link
+  also follows HIGHRES_IMU (MAVSDK's ``imu``; PX4 streams it at 50 Hz on an onboard link):
+  its specific force rides on each Odometry while fresh and the wrench estimate reads the
+  contact force from it (snamd/wrench.py). Only then: another 50 Hz stream and its
+  callbacks are not worth their cost to a daemon that does not read them.
 
 What the ground station is told: :class:`StatusTextSender` sends snamd's mission texts
 (:mod:`snamd.ground_texts`) as STATUSTEXT through MAVSDK's ServerUtility plugin, from
@@ -257,8 +259,10 @@ class MavlinkLink:
     """
 
     def __init__(self, url: str = DEFAULT_URL, *, rate_hz: float = 50.0,
-                 clock: Callable[[], float] = time.monotonic, mc_yaw_p: float = 2.8):
+                 clock: Callable[[], float] = time.monotonic, mc_yaw_p: float = 2.8,
+                 imu: bool = False):
         self.url = url
+        self.imu = imu           # follow HIGHRES_IMU (wrench.residual: accelerometer)
         self.mc_yaw_p = mc_yaw_p
         self.rate_hz = rate_hz
         self.clock = clock
@@ -331,22 +335,26 @@ class MavlinkLink:
         second), which measurably delayed the control loop's ticks. Mode changes, which the
         daemon reacts to, are handed to the loop with ``call_soon_threadsafe``."""
         t = self.telemetry
-        for name in ("set_rate_position_velocity_ned", "set_rate_attitude_quaternion",
-                     "set_rate_imu"):
+        rates = ["set_rate_position_velocity_ned", "set_rate_attitude_quaternion"]
+        if self.imu:
+            rates.append("set_rate_imu")
+        for name in rates:
             try:
                 await getattr(t, name)(self.rate_hz)
             except Exception as e:  # PX4 may refuse a rate; the default rate may still do
                 log.warning("telemetry: %s(%g) refused: %s", name, self.rate_hz, e)
         self._loop = asyncio.get_running_loop()
         plugin = t._plugin
-        for sub, fn in (("subscribe_position_velocity_ned", self._on_posvel),
-                        ("subscribe_attitude_quaternion", self._on_att),
-                        ("subscribe_attitude_angular_velocity_body", self._on_rates),
-                        ("subscribe_imu", self._on_imu),
-                        ("subscribe_armed", self._on_armed),
-                        ("subscribe_flight_mode", self._on_mode),
-                        ("subscribe_landed_state", self._on_landed),
-                        ("subscribe_status_text", self._on_status_text)):
+        subs = [("subscribe_position_velocity_ned", self._on_posvel),
+                ("subscribe_attitude_quaternion", self._on_att),
+                ("subscribe_attitude_angular_velocity_body", self._on_rates),
+                ("subscribe_armed", self._on_armed),
+                ("subscribe_flight_mode", self._on_mode),
+                ("subscribe_landed_state", self._on_landed),
+                ("subscribe_status_text", self._on_status_text)]
+        if self.imu:
+            subs.append(("subscribe_imu", self._on_imu))
+        for sub, fn in subs:
             self._subs.append((plugin, sub, getattr(plugin, sub)(self._guarded(fn))))
         from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
         self.direct = MavlinkDirectAsync(self._system)   # kept: its __del__ destroys it
