@@ -506,6 +506,32 @@ def test_snamd_face_end_light_touch_when_the_leading_guard_leaves():
     assert d.th.f_des_n > d.fsm.PAST_END_F_N
 
 
+def test_a_leading_guard_bouncing_off_a_new_face_is_not_its_end():
+    """Just after a turn the leading guard touches the new face and bounces off it for a
+    tick or two while the trailing one holds. Taken for the face's end, that held the whole
+    face at the light touch (PX4 over HIL: 0.8 N, most of the face unmapped); on a face
+    not yet followed GOOD_FACE_M it is not its end, and the push stays f_des."""
+    d = Drive("snamd", pos=(1.0, 2.0), yaw=0.4)
+    d.to_traversal(gc=FRONT)
+    m = d.cfg.vehicle.mass_kg
+    cn_w = d.rot @ AXES["+X"]
+    for _ in range(3):                           # both guards on the new face
+        d.step(f=(-1.2, 0.0), gc=FRONT, pos=d.move([0, 0.0024]))
+    pushes = []
+    for _ in range(10):                          # the leading guard bounces off for 0.2 s
+        out = d.step(f=(-1.2, 0.0), gc=(False, False, False, True), pos=d.move([0, 0.0024]))
+        assert out.state == State.TACTILE_TRAVERSAL
+        pushes.append(out.acc_ff_xy_m_s2 @ cn_w * m)
+    assert not d.fsm._past_end
+    assert all(p == pytest.approx(d.th.f_des_n) for p in pushes[1:]), pushes
+    out = follow_face(d, 2.0)                    # the face goes on: its end still ends it
+    pushes = []
+    for _ in range(10):
+        out = d.step(f=(-1.0, 0.0), gc=(False, False, False, True), pos=d.move([0, 0.0024]))
+        pushes.append(out.acc_ff_xy_m_s2 @ cn_w * m)
+    assert d.fsm._past_end and pushes[-1] == pytest.approx(d.fsm.PAST_END_F_N)
+
+
 def test_snamd_pivot_about_the_edge_with_the_trailing_guard():
     yaw0 = 0.4
     d, edge, out = run_to_pivot(yaw0)

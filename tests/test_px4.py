@@ -386,15 +386,13 @@ def test_px4_flies_the_tactile_box_mission_on_our_physics(px4_build, tmp_path):
     feed and motion capture reaches EKF2 as external vision, as in the thesis' lab.
     Measured here, 7 cold starts before the mapper's corner cuts held (2d05822): loop
     closed 7 of 7 after 61-64 s, precision 100 %, mean error 1.6-2.0 mm, coverage 99.3-100 %
-    in 6 (94 % once), area accuracy 97.16-99.62 %. Since, 5 cold starts at 39d644b+: loop
-    closed 5 of 5 after 63-67 s, precision 100 %, mean error 1.7-2.2 mm, area accuracy
-    99.62-99.97 % in 4 (95.11 % once), coverage 99.8-100 % in 2 and 83.8, 94.0, 95.3 % in
-    3: on some faces PX4 settles the contact at 0.8 N instead of 1.17 N, each guard's share
-    then under the mapper's 0.35 N (``mapping.min_guard_force_n``), and that face goes
-    mostly unmapped (replayed at 0.2 N: 100, 96.7, 100 %). Asserted, to catch a regression
-    and not the spread: the loop, precision >= 98 %, mean error <= 5 mm, coverage >= 80 %,
-    area >= 95 % (before the sprung arms and motion capture: stuck_gave_up, coverage 74 %,
-    precision 88.7 %)."""
+    in 6 (94 % once), area accuracy 97.16-99.62 %. Since, five more: coverage 83.8, 94.0
+    and 95.3 % in 3 (a leading guard's bounce off a new face taken for its end, the face
+    then held at 0.8 N and mostly unmapped); with that fixed, 3 cold starts: loop closed
+    after 64.1-64.2 s, area accuracy 99.75-99.93 %, coverage 99.3-100 %, precision 100 %,
+    mean error 1.7-1.8 mm. Asserted, to catch a regression and not the spread: the loop,
+    precision >= 98 %, mean error <= 5 mm, coverage >= 90 %, area >= 97 % (before the
+    sprung arms and motion capture: stuck_gave_up, coverage 74 %, precision 88.7 %)."""
     from sim_bridge.px4.flight import run_px4_demo
     m = run_px4_demo("box", tmp_path / "m", build=str(px4_build), max_time_s=150.0,
                      quiet=True)
@@ -402,9 +400,9 @@ def test_px4_flies_the_tactile_box_mission_on_our_physics(px4_build, tmp_path):
     mp = m["map"]
     assert m["end_reason"] == "loop_closed", text[-3000:]
     assert "arm sensors: arm feed: receiving" in text
-    assert mp["coverage"] >= 0.80 and mp["precision"] >= 0.98, mp
+    assert mp["coverage"] >= 0.90 and mp["precision"] >= 0.98, mp
     assert mp["mean_error_m"] <= 0.005, mp
-    assert mp["boxes"][0]["area_accuracy"] >= 0.95, mp["boxes"]
+    assert mp["boxes"][0]["area_accuracy"] >= 0.97, mp["boxes"]
 
 
 def test_demo_autopilot_px4_without_a_build_fails_in_one_line(tmp_path, monkeypatch, capsys):
