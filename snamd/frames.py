@@ -402,9 +402,12 @@ def roll_pitch_from_quat(q: ArrayLike) -> tuple[float, float]:
 
 
 def tilt_from_quat(q_wb: ArrayLike) -> float:
-    """Angle (rad) between the thrust axis and world up, independent of heading."""
-    tz = float(thrust_axis_world(q_wb).reshape(3)[2])
-    return math.acos(max(-1.0, min(1.0, tz)))
+    """Angle (rad) between the thrust axis and world up, independent of heading.
+
+    ``atan2(|t_xy|, t_z)``, not ``acos(t_z)``: near level acos loses half the digits (a
+    tilt of 5.4e-8 rad read 5.37e-8)."""
+    t = thrust_axis_world(q_wb).reshape(3)
+    return math.atan2(math.hypot(float(t[0]), float(t[1])), float(t[2]))
 
 
 # --------------------------------------------------------------------------- NED <-> ENU

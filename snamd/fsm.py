@@ -878,15 +878,19 @@ class SnamFsm:
                            < -self.TWIST_RAD)
                 self._twist_s = self._twist_s + inp.dt_s if twisted else 0.0
                 # (continuous: not for good - on a curve the leading guard lifts while the
-                # held normal catches up, and touches again: the face goes on). The leading
-                # guard's loss counts only on a face followed a while: just after a turn it
-                # bounces off the new face for a tick or two, and taken for the face's end
-                # that held the whole face at PAST_END_F_N (PX4 over HIL: 0.8 N instead of
-                # 1.17 N on one or two faces in three box flights of five, each guard's share
-                # then under the mapper's min_guard_force_n, the face mostly unmapped)
+                # held normal catches up, and touches again: the face goes on). With the
+                # axis normal the leading guard's loss counts only on a face followed a
+                # while: just after a turn it bounces off the new face for a tick or two,
+                # and taken for the face's end that held the whole face at PAST_END_F_N
+                # (PX4 over HIL: 0.8 N instead of 1.17 N on one or two faces in three box
+                # flights of five, each guard's share then under the mapper's
+                # min_guard_force_n, the face mostly unmapped). The continuous normal keeps
+                # the early end: it clears itself when the guard touches again, and a
+                # generated circle gave up without it
                 self._past_end = (self._past_end and not (self.continuous and gc[lead])) or (
                     self._lead_touched and self._lead_lost_s >= th.contact_lost_s
-                    and self._face_followed(pos)) or (self._twist_s >= self.TWIST_S)
+                    and (self.continuous or self._face_followed(pos))) or (
+                    self._twist_s >= self.TWIST_S)
                 trail_touch = bool(gc[trail])
             else:
                 trail_touch = in_contact

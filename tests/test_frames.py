@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from snamd import frames as fr
@@ -323,6 +323,7 @@ def test_attitude_conversion_consistent_with_vector_conversion(q_ned, x, y, z):
 
 
 @given(st.floats(-math.pi, math.pi), st.floats(-1.2, 1.2), st.floats(-1.2, 1.2))
+@example(0.0, 3.8341983664904424e-08, 3.8341983664904424e-08)   # near level (a CI run)
 def test_attitude_conversion_heading_matches_yaw_conversion(yaw_ned, pitch, roll):
     q_ned = quat_zyx(yaw_ned, pitch, roll)  # PX4 Euler in NED/FRD
     q_enu = fr.quat_ned_frd_to_enu_flu(q_ned)
@@ -330,8 +331,10 @@ def test_attitude_conversion_heading_matches_yaw_conversion(yaw_ned, pitch, roll
     assert fr.angle_diff(fr.yaw_from_quat(q_enu), want) == pytest.approx(0.0, abs=1e-9)
     r_n, p_n = fr.roll_pitch_from_quat(q_ned)
     r_e, p_e = fr.roll_pitch_from_quat(q_enu)
+    # cos(tilt) = cos r cos p, written as an atan2 that keeps its digits near level
+    sin_tilt = math.hypot(math.sin(r_n), math.cos(r_n) * math.sin(p_n))
     assert fr.tilt_from_quat(q_enu) == pytest.approx(
-        math.acos(math.cos(r_n) * math.cos(p_n)), abs=1e-9
+        math.atan2(sin_tilt, math.cos(r_n) * math.cos(p_n)), abs=1e-9
     )
     assert abs(math.cos(r_e) * math.cos(p_e)) == pytest.approx(
         abs(math.cos(r_n) * math.cos(p_n)), abs=1e-9

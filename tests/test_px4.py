@@ -122,11 +122,10 @@ def test_snamd_arms_after_readiness_and_flies_free_air_on_sih(px4_build, tmp_pat
     run of six (18.5 s into the mission); a CI run read p50 0.69 N: the
     estimate is not yet honest against PX4's estimator (issue 11, item 4), so the contact
     itself is not asserted here, only that the force sits well below f_0 most of the time.
-    Flown with PX4's accelerometer as the residual (``wrench.residual: accelerometer``, no
-    cleaner on SIH: docs/px4-sitl.md; through the moving average p50 0.28 N, p99 0.71 N, no
-    contact in 40 s), so that its stream reaching the core is asserted too."""
-    config = {**PX4_FLIGHT_CONFIG, "wrench": {"residual": "accelerometer"}}
-    r = fly(px4_build, tmp_path / "m", max_time_s=25.0, user_config=config)
+    PX4's accelerometer (``wrench.residual: accelerometer``) is no cleaner on SIH
+    (docs/px4-sitl.md: through the moving average no contact in one 40 s run, a contact
+    0.24 s in during a CI run)."""
+    r = fly(px4_build, tmp_path / "m", max_time_s=25.0, user_config=PX4_FLIGHT_CONFIG)
     text = "\n".join(r.daemon_lines)
     assert r.rc == 0, text[-2000:]
     assert r.px4_rc == 0
@@ -140,13 +139,6 @@ def test_snamd_arms_after_readiness_and_flies_free_air_on_sih(px4_build, tmp_pat
     assert force["p50_n"] < 1.5
     metrics = json.loads((r.out / "metrics.json").read_text())
     assert metrics["end_action"] == "hold", metrics
-    # PX4's HIGHRES_IMU reaches the core: hovering, the specific force is g up in FLU
-    # (SIH: 9.80 m/s^2 mean over 2001 samples)
-    from snamd.recorder import read_recording
-    sf = np.array([s.odom.specific_force_body_m_s2 for s in read_recording(
-        r.out / "recording.mcap").steps if s.odom is not None
-        and s.odom.specific_force_body_m_s2 is not None])
-    assert len(sf) > 200 and abs(float(np.median(sf[:, 2])) - G_M_S2) < 1.0, sf[:5]
 
 
 # ------------------------------------------------------------ HIL: our physics as PX4's world
@@ -198,13 +190,15 @@ def test_hil_sensor_at_rest_reads_gravity_up_and_the_baro_altitude():
 
 def test_hil_px4_gets_ready_on_our_feed_and_hovers_on_our_physics(px4_build):
     """PX4's EKF2 on our HIL_SENSOR + HIL_GPS: Ready for takeoff, then PX4's own take-off
-    and Hold fly our rigid body: it hovers at the take-off height on the hover command."""
+    and Hold fly our rigid body: it hovers at the take-off height on the hover command.
+    The link follows PX4's HIGHRES_IMU (``imu``, for ``wrench.residual: accelerometer``):
+    hovering, each odometry carries the specific force, g up in the body's FLU."""
     with HilRun(px4_build, real_time=True) as run:
         run.px4.wait_for(READY_FOR_TAKEOFF, 60.0)
         sim = run.sim
 
         async def take_off_and_hover() -> list[tuple[float, float, float]]:
-            link = MavlinkLink(run.px4.companion_url)
+            link = MavlinkLink(run.px4.companion_url, imu=True)
             try:
                 await link.connect(20.0)
                 await link.start_telemetry()
@@ -217,18 +211,23 @@ def test_hil_px4_gets_ready_on_our_feed_and_hovers_on_our_physics(px4_build):
                 samples = []
                 for _ in range(30):                      # 3 s of hover
                     await asyncio.sleep(0.1)
+                    sf = link.odometry(time.monotonic()).specific_force_body_m_s2
                     samples.append((float(sim.state.pos_ned_m[2]), float(sim.u.mean()),
-                                    float(link.tel.pos_ned_m[2] - sim.state.pos_ned_m[2])))
+                                    float(link.tel.pos_ned_m[2] - sim.state.pos_ned_m[2]),
+                                    math.nan if sf is None else sf[2],
+                                    math.nan if sf is None else math.hypot(sf[0], sf[1])))
                 return samples
             finally:
                 await link.close()
         samples = asyncio.run(take_off_and_hover())
         assert run.error is None
-    z, u, est_err = (np.array(c) for c in zip(*samples, strict=True))
+    z, u, est_err, sf_up, sf_xy = (np.array(c) for c in zip(*samples, strict=True))
     assert np.all(np.abs(z + 1.0) < 0.1), z               # at the take-off height
     assert abs(u.mean() - QuadModel().hover_u) < 0.03     # on the hover command
     assert np.all(np.abs(est_err - est_err.mean()) < 0.05)  # PX4's estimate follows ours
     assert math.isfinite(run.sim.stats.sim_s) and run.sim.stats.controls > 1000
+    assert np.all(np.abs(sf_up - G_M_S2) < 0.5), sf_up     # the accelerometer, g up
+    assert np.all(sf_xy < 0.3), sf_xy                       # hovering: nothing sideways
 
 
 def test_snamd_flies_free_air_on_hil_without_contact(px4_build, tmp_path):
