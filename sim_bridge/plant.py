@@ -86,7 +86,8 @@ class Plant:
                                        vehicle.yaw_inertia_kg_m2)
         st = physics.state()
         controller.set_setpoint(st.pos_xy_m, st.yaw_rad)
-        sensors = Sensors(sim_cfg.sensors, vehicle, seed, height_m=sim_cfg.physics.body_z_m)
+        sensors = Sensors(sim_cfg.sensors, vehicle, seed, height_m=sim_cfg.physics.body_z_m,
+                          gravity_m_s2=gravity_m_s2)
         return cls(physics, controller, sensors, mass_kg=vehicle.mass_kg,
                    gravity_m_s2=gravity_m_s2)
 

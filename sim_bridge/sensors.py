@@ -81,7 +81,7 @@ class Sensors:
     """Odometry and arm-angle streams from the true state."""
 
     def __init__(self, cfg: SensorConfig, vehicle: VehicleConfig, seed: int | None = 0,
-                 height_m: float | None = None):
+                 height_m: float | None = None, gravity_m_s2: float = 9.80665):
         self.cfg = cfg
         self.vehicle = vehicle
         self.height_m = PhysicsConfig().body_z_m if height_m is None else float(height_m)
@@ -99,8 +99,7 @@ class Sensors:
                             + self.arm_bias_rad).tolist()
         self._rng_acc = np.random.default_rng(s_acc)
         self.accel_bias_m_s2 = self._rng_acc.normal(0.0, cfg.accel_bias_sigma_m_s2, 3)
-        self._mass_kg = float(vehicle.mass_kg)
-        self._g = 9.80665
+        self._g = float(gravity_m_s2)     # the plant's, so the hover reads what it flies
         self._odom_clock = _Clock(cfg.odom_rate_hz)
         self._pos_delay_s = float(cfg.odom_pos_delay_s)
         self._vel_delay_s = float(cfg.odom_vel_delay_s)

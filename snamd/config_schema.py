@@ -112,7 +112,7 @@ class WrenchConfig:
                            "velocity (thesis); accelerometer = the autopilot's specific force "
                            "when its odometry carries one, else the velocity's difference")
     gravity_m_s2: float = num(9.80665, 9.0, 10.5)
-    accel_lowpass_hz: float = num(8.0, 0.1, 50.0, "on the differentiated velocity")
+    accel_lowpass_hz: float = num(8.0, 0.1, 50.0, "on the odometry term (either residual)")
     odom_sigma_n: float = num(0.35, 1e-3, 20.0, "odometry residual noise, per axis")
     arm_sigma_n: float = num(0.08, 1e-4, 20.0, "arm-spring force noise along its direction")
     arm_perp_sigma_n: float = num(0.8, 1e-4, 20.0, "arm-spring force across its direction")

@@ -107,9 +107,10 @@ class Odometry:
     ENU. ``yaw_rate_rad_s`` is the body z rate (counter-clockwise positive).
     ``specific_force_body_m_s2``: what the autopilot's accelerometer reads, body FLU
     (non-gravitational force per mass: +g on z when hovering level), or None when the
-    autopilot sends none; the external force estimate prefers it to differentiating the
-    velocity (snamd/wrench.py). It is not part of :meth:`is_finite`: a bad accelerometer
-    sample only makes the estimate fall back to the velocity.
+    autopilot sends none; with ``wrench.residual: accelerometer`` the external force
+    estimate reads it instead of differentiating the velocity (snamd/wrench.py). It is not
+    part of :meth:`is_finite`: a bad accelerometer sample only makes the estimate fall back
+    to the velocity.
     """
 
     t_s: float

@@ -277,8 +277,7 @@ def decode_odometry(d: dict) -> Odometry:
                     pos_enu_m=_nt(d["pos_enu_m"]),  # type: ignore[arg-type]
                     vel_enu_m_s=_nt(d["vel_enu_m_s"]), q_wb=_nt(d["q_wb"]),  # type: ignore
                     yaw_rate_rad_s=decode_number(d["yaw_rate_rad_s"]),
-                    specific_force_body_m_s2=(None if d.get("specific_force_body_m_s2") is None
-                                              else _nt(d["specific_force_body_m_s2"])))
+                    specific_force_body_m_s2=_nt_opt(d.get("specific_force_body_m_s2")))
 
 
 def decode_arm_angles(d: dict) -> ArmAngles:
