@@ -154,7 +154,7 @@ SUMMARY_COLUMNS = ("family", "flights", "success", "loop closed", "coverage (mea
                    "reachable outline (mean)", "coverage of it (mean)",
                    "precision (mean)", "mean error [mm] (mean)",
                    "time to close the loop [s] mean (min-max)", "end reasons",
-                   "ended away (> 0.5 m)")
+                   f"ended away (> {AWAY_M:g} m)")
 
 
 def summary_cells(label: str, rows: list[dict[str, Any]]) -> list[str]:
