@@ -894,7 +894,10 @@ class SnamFsm:
                 trail_touch = bool(gc[trail])
             else:
                 trail_touch = in_contact
-            lead_touch = gc is not None and bool(gc[lead])
+            # (past the face's end the leading guard is out beyond the edge: a touch of it
+            # then is not the face - PX4 over HIL: one tick of it as the trailing guard let
+            # go put the pivot 0.28 m out in free air and the turn found no face)
+            lead_touch = gc is not None and bool(gc[lead]) and not self._past_end
             if trail_touch or lead_touch:
                 # the edge is where the last guard to touch (the trailing one, normally)
                 # leaves the face

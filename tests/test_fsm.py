@@ -532,6 +532,28 @@ def test_a_leading_guard_bouncing_off_a_new_face_is_not_its_end():
     assert d.fsm._past_end and pushes[-1] == pytest.approx(d.fsm.PAST_END_F_N)
 
 
+def test_a_leading_guard_blip_past_the_face_end_does_not_move_the_edge():
+    """Past the face's end the leading guard is out beyond the edge. PX4 over HIL: as the
+    trailing guard let go, the leading arm read one tick of contact, the edge was taken
+    from it, 0.28 m out in free air, and the turn about it never found the next face.
+    The pivot stays where the trailing guard left the face."""
+    d = Drive("snamd", pos=(1.0, 2.0), yaw=0.4)
+    d.to_traversal(gc=FRONT)
+    follow_face(d, 2.0)
+    edge = None
+    for _ in range(8):
+        d.step(f=(-1.0, 0.0), gc=(False, False, False, True), pos=d.move([0, 0.0024]))
+        edge = rim_point_w(d, FR)
+    assert d.fsm._past_end
+    d.step(f=(0.0, 0.0), gc=(True, False, False, False), pos=d.move([0, 0.0024]))
+    for _ in range(10):
+        out = d.step(f=(0.0, 0.0), gc=NONE, pos=d.move([0, 0.0024]))
+        if out.state == State.TACTILE_TURNING:
+            break
+    assert out.state == State.TACTILE_TURNING
+    np.testing.assert_allclose(d.fsm._pivot_w, edge, atol=1e-9)
+
+
 def test_snamd_pivot_about_the_edge_with_the_trailing_guard():
     yaw0 = 0.4
     d, edge, out = run_to_pivot(yaw0)
