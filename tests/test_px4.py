@@ -389,9 +389,13 @@ def test_px4_flies_the_tactile_box_mission_on_our_physics(px4_build, tmp_path):
     and 95.3 % in 3 (a leading guard's bounce off a new face taken for its end, the face
     then held at 0.8 N and mostly unmapped); with that fixed, 3 cold starts: loop closed
     after 64.1-64.2 s, area accuracy 99.75-99.93 %, coverage 99.3-100 %, precision 100 %,
-    mean error 1.7-1.8 mm. Asserted, to catch a regression and not the spread: the loop,
-    precision >= 98 %, mean error <= 5 mm, coverage >= 90 %, area >= 97 % (before the
-    sprung arms and motion capture: stuck_gave_up, coverage 74 %, precision 88.7 %)."""
+    mean error 1.7-1.8 mm. A fresh-clone CI run then gave up at the fourth corner: the
+    leading arm read one tick of contact as the trailing guard let go, and the pivot was
+    taken 0.28 m out in free air; with that fixed, 3 cold starts: loop closed after
+    64.2-64.3 s, area 99.83-99.91 %, coverage 100 %, mean error 1.6-1.7 mm. Asserted, to
+    catch a regression and not the spread: the loop, precision >= 98 %, mean error <= 5 mm,
+    coverage >= 90 %, area >= 97 % (before the sprung arms and motion capture:
+    stuck_gave_up, coverage 74 %, precision 88.7 %)."""
     from sim_bridge.px4.flight import run_px4_demo
     m = run_px4_demo("box", tmp_path / "m", build=str(px4_build), max_time_s=150.0,
                      quiet=True)
