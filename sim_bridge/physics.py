@@ -32,6 +32,12 @@ Guard/obstacle contacts use solref (5 ms, 1) and solimp (0.95, 0.99, 1 mm): ~10 
 penetration at 1.25 N, ~2 mm in a 1 m/s head-on impact; dt 0.5-5 ms with implicitfast is
 stable (MuJoCo raises the time constant to 2 dt when dt > 2.5 ms).
 
+Convex collisions go through libccd (``nativeccd`` off). MuJoCo's native CCD, its default
+since 3.3, once returned a guard 24 mm inside a wall's 5 mm end cylinder in a single step
+from a touch (cylinder-cylinder; 496 N on the guard, the vehicle kicked to 0.8 m/s and the
+mission lost; lock-step corners, seed 0, MuJoCo 4.0.1); with libccd the same flight's
+largest contact force was 38 N (a concave corner struck) and its loop closed.
+
 Obstacles are static geoms on the world body, centred on the flight height:
 a rectangle is one box; another convex polygon is one convex prism (a mesh); a
 non-convex polygon is split into triangles (ear clipping), each a prism - the union has
@@ -264,7 +270,7 @@ def build_model_xml(world: World, vehicle: VehicleConfig, cfg: PhysicsConfig) ->
     xml = f"""<mujoco model="xplorer_planar">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{_f(cfg.dt_s)}" integrator="{cfg.integrator}" gravity="0 0 0">
-    <flag gravity="disable" multiccd="disable"/>
+    <flag gravity="disable" multiccd="disable" nativeccd="disable"/>
   </option>
   <default>
     <geom condim="1" solref="{solref}" solimp="{solimp}" margin="0" gap="0"/>

@@ -257,7 +257,9 @@ def test_frictionless_option():
     sim = XplorerSim(load_world("box"), VEH, PhysicsConfig(wall_friction=0.0))
     log = slide_along_box(sim, 1.5)
     steady = log[len(log) // 2:]
-    assert np.abs(steady[:, 2]).max() < 1e-6
+    # what is left is libccd's contact normal, 2e-4 rad off the face's (0.3 mN of 1.25 N;
+    # MuJoCo's native CCD, exact here, once put a guard 24 mm into a wall's end: physics.py)
+    assert np.abs(steady[:, 2]).max() < 1e-3
 
 
 def test_physics_is_deterministic():
