@@ -86,7 +86,10 @@ class ThresholdsConfig:
     f_map_n: float = num(1.0, 0.0, 50.0, "mapping starts above")
     f_map_stop_n: float = num(0.195, 0.0, 50.0, "mapping stops when both components below")
     f_release_n: float = num(0.4, 0.0, 50.0, "contact lost below (hysteresis)")
-    turn_max_deg: float = num(180.0, 5.0, 360.0, "Tactile Turning gives up after")
+    # Algorithm 2's text says about 180 deg (profile thesis keeps it). Round a thin wall's
+    # end the far side is reached only at 180 deg less its thickness over the pivot radius,
+    # and the body lags the commanded yaw: corners gave up there in 2 seeds of 10 (lock-step)
+    turn_max_deg: float = num(210.0, 5.0, 360.0, "Tactile Turning gives up after")
     turn_min_deg: float = num(40.0, 0.0, 180.0, "pivoting on an edge ends in contact only after")
     contact_settle_s: float = num(1.0, 0.0, 10.0, "a loss of contact this soon is a bounce")
     contact_lost_s: float = num(0.1, 0.0, 5.0, "force below f_release this long = wall ended")

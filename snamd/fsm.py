@@ -119,6 +119,7 @@ from .config_schema import SnamConfig
 from .control import ContactAdmittance, YawAdmittance, frontier_bound
 from .frames import angle_diff, rot_body_to_world, wrap_2pi
 from .fsm_table import Event, next_state
+from .geometry import RunningLine
 from .types import EndReason, EventKind, MissionEvent, State
 from .vehicle import VehicleGeometry
 
@@ -822,6 +823,15 @@ class SnamFsm:
             lam_axis = self.lam[1]
             new_cn = contact_normal_from_force(f, th.f_contact_n, lam_axis)
             wall_ahead = False
+            if (new_cn is not None and not self.thesis_turning
+                    and inp.t_s - self.t_state < th.contact_settle_s
+                    and abs(float(f @ self.lam_b)) <= abs(float(f @ self.cn_b))):
+                # conforming to a face just touched, the body is not yet square to it: the
+                # face's own push shows along lambda too (lock-step, corners: 35 deg off
+                # after a turn, the new face's 2.4 N read 1.5 N along -lambda, a false
+                # concave corner, then a give-up, in 2 seeds of 10). While it conforms, a
+                # wall ahead is a push from ahead that outweighs the push from the face
+                new_cn = None
         if (not self.thesis_turning and self._past_end and self._face_followed(pos)
                 and new_cn == self.lam and not wall_ahead):
             # the face ended under the leading guard and something is right ahead of it:
@@ -904,7 +914,12 @@ class SnamFsm:
                 self._edge_guard = trail if trail_touch else lead
                 self._edge_w = self._edge_from_guard(pos, rot, self._edge_guard, inp.bend_rad,
                                                      settled and not self._past_end)
-            if settled and self.lost_s >= th.contact_lost_s:
+            if lead_touch and gc is not None and settled:
+                # (once conformed: rolling round a short face's end before that, the lead
+                # guard's edge, in a frame not yet the face's, was 6 cm beyond it)
+                self._lead_edge_w = self._edge_from_guard(pos, rot, lead, inp.bend_rad, False)
+            if settled and self.lost_s >= th.contact_lost_s and not (
+                    self._edge_w is not None and self._slide_to_the_lead_edge(pos, rot, inp)):
                 if self._edge_w is not None:
                     self._start_pivot(inp, pos, events)
                 else:
@@ -940,9 +955,11 @@ class SnamFsm:
         self._yaw_hold: float | None = None
         self._path: list[tuple[float, float]] = []
         self._edge_w: np.ndarray | None = None
+        self._lead_edge_w: np.ndarray | None = None
         self._edge_guard = self._trailing_guard() if self.cn else 0
         self._face_n: float | None = None
         self._face_frame: tuple[np.ndarray, np.ndarray] | None = None
+        self._face_fit: RunningLine | None = None
         self._lead_touched = False
         self._lead_lost_s = 0.0
         self._past_end = False
@@ -970,6 +987,7 @@ class SnamFsm:
         if self._face_frame is None and learn:
             # fixed once the vehicle has conformed to the face (settled traversal)
             self._face_frame = (rot @ self.cn_b, rot @ self.lam_b)
+            self._face_fit = RunningLine(self._face_frame[1])
         cn_w, lam_w = self._face_frame if self._face_frame is not None else (
             rot @ self.cn_b, rot @ self.lam_b)
         rim_n = float(c_w @ cn_w) + g.guard_radius_m
@@ -977,11 +995,74 @@ class SnamFsm:
             self._face_n = rim_n if self._face_n is None else \
                 self._face_n + self.FACE_LEARN_GAIN * (
                     min(rim_n, self._face_n + self.FACE_CREEP_M) - self._face_n)
+            self._face_fit.add(c_w)
         face_n = self._face_n if self._face_n is not None else rim_n
+        line = self._fitted_face(cn_w, lam_w)
+        if line is not None:
+            # the face as the touching guard's centres drew it, one radius further on
+            cn_w, lam_w, face_n = line
         depth = min(max(face_n - float(c_w @ cn_w), 0.0), g.guard_radius_m)
         back = math.sqrt(max(g.guard_radius_m**2 - depth**2, 0.0))
         s_edge = float(c_w @ lam_w) - back
         return s_edge * lam_w + face_n * cn_w
+
+    FACE_FIT_SPAN_M = 0.1
+
+    def _fitted_face(self, cn_w: np.ndarray, lam_w: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """The face line fitted to the touching guard's centres (C_n, lambda, the face's
+        offset along C_n; world), once they span ``FACE_FIT_SPAN_M``; else None.
+
+        The face frame is the body's when the face was first learnt, and the body is not
+        always square to the face then: 6 deg off, the line taken along it ended 10 cm
+        off the face 1 m on (lock-step box, seed 8: the pivot 10 cm beyond the east face,
+        a false concave corner after the turn, a corner 0.2 m unmapped; corners seeds 3
+        and 4 the same). A guard in contact keeps its centre one radius from the face, so
+        the line through the centres is the face's direction wherever the body points.
+        """
+        if self._face_fit is None or self._face_fit.span < self.FACE_FIT_SPAN_M:
+            return None
+        fit = self._face_fit.fit()
+        if fit is None:
+            return None
+        (c0, u), _ = fit
+        u = u if float(u @ lam_w) >= 0.0 else -u
+        n = np.array([u[1], -u[0]])
+        n = n if float(n @ cn_w) >= 0.0 else -n
+        return n, u, float(c0 @ n) + self.geom.guard_radius_m
+
+    EDGE_SHORT_M = 0.05
+    SLIDE_TO_EDGE_S = 3.0
+
+    def _slide_to_the_lead_edge(self, pos: np.ndarray, rot: np.ndarray,
+                                inp: FsmInput) -> bool:
+        """Contact lost past the face's end: slide on (True) while the trailing guard is
+        still short of where the leading guard left the face.
+
+        The face's end is where the leading guard left it. When the contact goes with the
+        trailing guard more than ``EDGE_SHORT_M`` short of that point, the face goes on
+        under it: pivoting there swings the leading guard back into the same face, read as
+        the next one (lock-step, corners: at a panel's end the leading guard's release
+        bounced the vehicle off, the force fell under f_release with the trailing guard
+        0.26 m short of the end, and a "next face" on the same panel, a false concave
+        corner and a give-up followed, in 2 seeds of 10). Pivoting about the far point with
+        the leading guard instead leaves the trailing guard beyond the end after the turn,
+        off the far side of a thin wall. So the vehicle slides on with the light touch
+        until the trailing guard's centre reaches the lead's edge (at most
+        ``SLIDE_TO_EDGE_S``), and pivots there about that edge.
+        """
+        if not self._past_end or self._lead_edge_w is None or self._face_frame is None:
+            return False
+        lam_w = self._face_frame[1]
+        s_lead = float(self._lead_edge_w @ lam_w)
+        if float(self._edge_w @ lam_w) >= s_lead - self.EDGE_SHORT_M:
+            return False                       # the trailing guard left where the lead did
+        b = None if inp.bend_rad is None else np.nan_to_num(inp.bend_rad)
+        c_w = pos + rot @ self.geom.guard_centres_body_m(b)[self._trailing_guard()]
+        if float(c_w @ lam_w) < s_lead and self.lost_s < self.SLIDE_TO_EDGE_S:
+            return True
+        self._edge_w, self._edge_guard = self._lead_edge_w, self._trailing_guard()
+        return False
 
     def _aligned_yaw(self, inp: FsmInput, pos: np.ndarray, in_contact: bool) -> float:
         """snamd's traversal yaw: held, and turned only by the wall's measured direction.
@@ -1085,6 +1166,7 @@ class SnamFsm:
     PAST_END_F_N = 0.8
     PIVOT_PUSH_N = 0.6
     YAW_BLOCKED_RAD = math.radians(10.0)
+    BLOCKED_RATE = 0.5             # of psi_dot_c: turning slower than this, the yaw is held
 
     def _turn(self, inp: FsmInput, f: np.ndarray, pos: np.ndarray, rot: np.ndarray,
               dt: float, events: list[MissionEvent]) -> None:
@@ -1112,7 +1194,12 @@ class SnamFsm:
         if self.turned_rad >= math.radians(th.turn_min_deg):
             # the next face stops the rotation about the edge (the body lags the commanded
             # yaw), or presses the guard harder than the pivot does
-            lagging = angle_diff(inp.yaw_rad, self.turn_yaw) > self.YAW_BLOCKED_RAD
+            # (blocked: the body not turning; one that lags but turns, catching up, is not:
+            # lock-step box, a corner's turn begun with the body still yawing the other way
+            # off the face lagged 17-40 deg while it turned at 0.36 rad/s, and the "next
+            # face" 45 deg into the turn was free air)
+            lagging = angle_diff(inp.yaw_rad, self.turn_yaw) > self.YAW_BLOCKED_RAD and (
+                self.turn_sign * inp.yaw_rate_rad_s < self.BLOCKED_RATE * th.turn_rate_rad_s)
             self._blocked_s = self._blocked_s + dt if lagging else 0.0
             blocked = self._blocked_s >= self.NEXT_FACE_S
             self._press_s = self._press_s + dt if f_n > th.f_turn_contact_n else 0.0

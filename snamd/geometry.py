@@ -233,3 +233,47 @@ def douglas_peucker(p: np.ndarray, tol: float) -> list[int]:
             keep.add(m)
             stack += [(a, m), (m, b)]
     return sorted(keep)
+
+
+class RunningLine:
+    """Running principal line of a face's points: O(1) per point (the hot path of the
+    contact mapper, and the state machine's face line). ``span`` is the extent along
+    ``lam_w`` when one is given."""
+
+    def __init__(self, lam_w: np.ndarray | None = None):
+        self.lam_w = lam_w
+        self.n = 0
+        self.sx = self.sy = self.sxx = self.sxy = self.syy = 0.0
+        self.smin, self.smax = math.inf, -math.inf
+        self._o = (0.0, 0.0)       # the sums are taken about the first point: no cancellation
+
+    def add(self, p: np.ndarray) -> None:
+        if self.n == 0:
+            self._o = (float(p[0]), float(p[1]))
+        x, y = float(p[0]) - self._o[0], float(p[1]) - self._o[1]
+        self.n += 1
+        self.sx += x
+        self.sy += y
+        self.sxx += x * x
+        self.sxy += x * y
+        self.syy += y * y
+        if self.lam_w is not None:
+            s = float(p[0]) * self.lam_w[0] + float(p[1]) * self.lam_w[1]
+            self.smin, self.smax = min(self.smin, s), max(self.smax, s)
+
+    @property
+    def span(self) -> float:
+        return self.smax - self.smin if self.n else 0.0
+
+    def fit(self) -> tuple[tuple[np.ndarray, np.ndarray], float] | None:
+        """((centroid, unit direction), spread across / spread along), or None."""
+        if self.n < 5:
+            return None
+        cx, cy = self.sx / self.n, self.sy / self.n
+        cov = np.array([[self.sxx / self.n - cx * cx, self.sxy / self.n - cx * cy],
+                        [self.sxy / self.n - cx * cy, self.syy / self.n - cy * cy]])
+        w, v = np.linalg.eigh(cov)
+        if w[1] <= 1e-12:
+            return None
+        ratio = math.sqrt(max(w[0], 0.0) / w[1])
+        return (np.array([cx + self._o[0], cy + self._o[1]]), v[:, 1]), ratio

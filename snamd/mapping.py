@@ -26,6 +26,7 @@ import numpy as np
 
 from .config_schema import MappingConfig
 from .frames import angle_diff
+from .geometry import RunningLine
 from .vehicle import VehicleGeometry
 
 
@@ -55,52 +56,13 @@ class _Pt(NamedTuple):
     key: tuple[int | None, int]
 
 
-class _LineAcc:
-    """Running principal line of a face's points: O(1) per point (the hot path)."""
-
-    def __init__(self, lam_w: np.ndarray | None = None):
-        self.lam_w = lam_w
-        self.n = 0
-        self.sx = self.sy = self.sxx = self.sxy = self.syy = 0.0
-        self.smin, self.smax = math.inf, -math.inf
-
-    def add(self, p: np.ndarray) -> None:
-        x, y = float(p[0]), float(p[1])
-        self.n += 1
-        self.sx += x
-        self.sy += y
-        self.sxx += x * x
-        self.sxy += x * y
-        self.syy += y * y
-        if self.lam_w is not None:
-            s = x * self.lam_w[0] + y * self.lam_w[1]
-            self.smin, self.smax = min(self.smin, s), max(self.smax, s)
-
-    @property
-    def span(self) -> float:
-        return self.smax - self.smin if self.n else 0.0
-
-    def fit(self) -> tuple[tuple[np.ndarray, np.ndarray], float] | None:
-        """((centroid, unit direction), spread across / spread along), or None."""
-        if self.n < 5:
-            return None
-        cx, cy = self.sx / self.n, self.sy / self.n
-        cov = np.array([[self.sxx / self.n - cx * cx, self.sxy / self.n - cx * cy],
-                        [self.sxy / self.n - cx * cy, self.syy / self.n - cy * cy]])
-        w, v = np.linalg.eigh(cov)
-        if w[1] <= 1e-12:
-            return None
-        ratio = math.sqrt(max(w[0], 0.0) / w[1])
-        return (np.array([cx, cy]), v[:, 1]), ratio
-
-
 def _off_line_m(pts: np.ndarray, line: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     c, d = line
     rel = pts[:, :2] - c
     return np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0])
 
 
-def _straight_filter(pts: list[_Pt], face: _LineAcc,
+def _straight_filter(pts: list[_Pt], face: RunningLine,
                      slot_sums: dict[tuple, list]) -> list[_Pt]:
     """On a long straight face, the points to keep: what the sensors got wrong is not
     wall. Dropped is a sample more than ``OFF_LINE_M`` off the face's fitted line, and one
@@ -134,7 +96,7 @@ STRAIGHT_MIN_POINTS = 10
 STRAIGHT_MIN_SPAN_M = 0.3
 
 
-def _can_judge(face: _LineAcc) -> bool:
+def _can_judge(face: RunningLine) -> bool:
     """Enough of a face to tell a straight wall from a curve (:func:`_straight_filter`)."""
     return face.n >= STRAIGHT_MIN_POINTS and face.span >= STRAIGHT_MIN_SPAN_M
 
@@ -191,7 +153,7 @@ class ContactMapper:
         # current face: its direction, its points (for its line), and held points
         self._lam_w: np.ndarray | None = None
         self._face_pts: list[np.ndarray] = []
-        self._line = _LineAcc()
+        self._line = RunningLine()
         self._held: list[np.ndarray] = []         # this face's tail, not yet released
         self._held_s: list[float] = []            # their positions along lambda
         self._head_s: float | None = None         # this face's corner cut, along lambda
@@ -253,7 +215,7 @@ class ContactMapper:
             confirmed = []
             self._face = face_id
             self._lam_w = lam_w
-            self._line = _LineAcc(lam_w)
+            self._line = RunningLine(lam_w)
             self._head_s = None
         touching = set(int(i) for i in idx)
         for g in list(self._pending):
@@ -336,7 +298,7 @@ class ContactMapper:
             # a face without a point of its own (lambda swung through a diagonal for a
             # tick or two at a convex corner): the corner behind is still the next face's
             self._held, self._held_s, self._face_pts = [], [], []
-            self._line = _LineAcc()
+            self._line = RunningLine()
             return
         if self._prev is not None:            # two corners in a row unresolved: let go
             out += self._prev[2]
@@ -347,7 +309,7 @@ class ContactMapper:
         else:
             out += self._vouch(self._held)
         self._held, self._held_s, self._face_pts = [], [], []
-        self._line = _LineAcc()
+        self._line = RunningLine()
 
     def _cut_corner(self, line: tuple[np.ndarray, np.ndarray], out: list[np.ndarray]) -> None:
         """Both lines known: cut the old tail and the new head at their intersection."""
@@ -369,7 +331,7 @@ class ContactMapper:
         self._held = [self._held[i] for i in keep]
         self._held_s = [self._held_s[i] for i in keep]
         self._face_pts = [p for p in self._face_pts if self._s(p) >= self._head_s]
-        self._line = _LineAcc(self._lam_w)
+        self._line = RunningLine(self._lam_w)
         for p in self._face_pts:
             self._line.add(p)
 

@@ -446,6 +446,27 @@ def test_setpoint_stays_within_d_step_of_the_vehicle(profile):
     assert {State.EXPLORATION, State.TACTILE_TRAVERSAL, State.TACTILE_TURNING} <= seen
 
 
+def test_a_new_faces_own_push_along_lambda_while_conforming_is_not_a_concave_corner():
+    """Just after a face is touched (a turn's end) the body is not yet square to it, and
+    the face's push shows along -lambda too: 35 deg off, 2.4 N read as (-2.0, -1.4) N.
+    While it conforms (contact_settle_s) a wall ahead is a push from ahead that outweighs
+    the face's; afterwards Algorithm 3's test of the lambda component alone holds again."""
+    d = Drive("snamd", yaw=0.9)
+    d.to_traversal()
+    for _ in range(10):
+        out = d.step(f=(-2.0, -1.6))
+        assert out.contact_normal == "+X" and not out.corner
+    out = d.step(f=(-1.2, -1.8))                 # a wall ahead, conforming or not
+    assert out.contact_normal == "+Y" and out.corner
+    e = Drive("snamd", yaw=0.9)
+    e.to_traversal()
+    for _ in range(int(e.th.contact_settle_s / DT) + 1):
+        out = e.step(f=(-1.6, 0.0))
+        assert out.contact_normal == "+X"
+    out = e.step(f=(-2.0, -1.6))                 # settled: the lambda component decides
+    assert out.contact_normal == "+Y" and out.corner
+
+
 # --------------------------------------------------------------------------- snamd: face end
 
 
@@ -466,19 +487,32 @@ def rim_point_w(d: Drive, guard: int) -> np.ndarray:
     return d.pos + d.rot @ (c + d.geom.guard_radius_m * AXES["+X"])
 
 
+STEP_M = 0.0024                              # a tick at the traverse speed, 0.12 m/s
+
+
+def trail_to_the_end(d: Drive) -> np.ndarray:
+    """The leading (front-left) guard has just left the face at its end: the trailing
+    (front-right) one slides on to the same point, a guard spacing along lambda, and
+    leaves there. Returns its rim point at its last touch."""
+    c = d.geom.guard_centres_body_m()
+    edge = None
+    for _ in range(int(math.ceil((c[FL][1] - c[FR][1]) / STEP_M))):
+        out = d.step(f=(-1.0, 0.0), gc=(False, False, False, True), pos=d.move([0, STEP_M]))
+        assert out.state == State.TACTILE_TRAVERSAL
+        edge = rim_point_w(d, FR)
+    return edge
+
+
 def run_to_pivot(yaw0: float = 0.4):
     """A face followed for 2 s; its end: the leading (front-left) guard leaves, then the
-    trailing (front-right) one. Returns the drive (pivot just started) and the trailing
-    guard's rim point at its last touch."""
+    trailing (front-right) one, where the leading one did. Returns the drive (pivot just
+    started) and the trailing guard's rim point at its last touch."""
     d = Drive("snamd", pos=(1.0, 2.0), yaw=yaw0)
     d.to_traversal(gc=FRONT)
     assert d.fsm._leading_guard() == FL and d.fsm._trailing_guard() == FR
     out = follow_face(d, 2.0)
     assert out.state == State.TACTILE_TRAVERSAL
-    edge = None
-    for _ in range(8):
-        out = d.step(f=(-1.0, 0.0), gc=(False, False, False, True), pos=d.move([0, 0.0024]))
-        edge = rim_point_w(d, FR)
+    edge = trail_to_the_end(d)
     for _ in range(10):
         out = d.step(f=(0.0, 0.0), gc=NONE, pos=d.move([0, 0.0024]))
         if out.state == State.TACTILE_TURNING:
@@ -532,6 +566,39 @@ def test_a_leading_guard_bouncing_off_a_new_face_is_not_its_end():
     assert d.fsm._past_end and pushes[-1] == pytest.approx(d.fsm.PAST_END_F_N)
 
 
+def test_contact_lost_short_of_where_the_leading_guard_left_slides_on_to_it():
+    """The face ends where the leading guard left it. Lock-step, corners: at a panel's end
+    the leading guard's release bounced the vehicle off and the force fell under
+    f_release with the trailing guard 0.26 m short of the end; pivoting there swung the
+    leading guard back into the same panel. Now the vehicle slides on, its setpoint
+    pressing back towards the face, until the trailing guard's centre reaches the lead's
+    edge, and pivots there, about that edge, with the trailing guard."""
+    d = Drive("snamd", pos=(1.0, 2.0), yaw=0.4)
+    d.to_traversal(gc=FRONT)
+    follow_face(d, 2.0)
+    lead_edge = rim_point_w(d, FL)               # the leading guard's rim, its last touch
+    lam_w = d.rot @ AXES["+Y"]
+    for _ in range(8):                           # the trailing guard holds for 2 cm more
+        d.step(f=(-1.0, 0.0), gc=(False, False, False, True), pos=d.move([0, STEP_M]))
+    assert d.fsm._past_end
+    c_fr = d.geom.guard_centres_body_m()[FR]
+    n = 0
+    while True:                                  # all contact gone
+        out = d.step(f=(0.0, 0.0), gc=NONE, pos=d.move([0, STEP_M]))
+        n += 1
+        trail_s = float((d.pos + d.rot @ c_fr) @ lam_w)
+        if out.state != State.TACTILE_TRAVERSAL:
+            break
+        assert trail_s < float(lead_edge @ lam_w) + STEP_M
+        assert (out.setpoint_xy_m - d.pos) @ (d.rot @ AXES["+X"]) > 0.0   # back to it
+        assert n * DT < d.fsm.SLIDE_TO_EDGE_S + 0.1
+    assert out.state == State.TACTILE_TURNING
+    assert trail_s >= float(lead_edge @ lam_w) - STEP_M
+    assert n * DT > 1.5                          # slid the 0.2 m on, not pivoted at once
+    np.testing.assert_allclose(d.fsm._pivot_w, lead_edge, atol=1e-3)
+    assert d.fsm._pivot_guard == FR
+
+
 def test_a_leading_guard_blip_past_the_face_end_does_not_move_the_edge():
     """Past the face's end the leading guard is out beyond the edge. PX4 over HIL: as the
     trailing guard let go, the leading arm read one tick of contact, the edge was taken
@@ -540,10 +607,7 @@ def test_a_leading_guard_blip_past_the_face_end_does_not_move_the_edge():
     d = Drive("snamd", pos=(1.0, 2.0), yaw=0.4)
     d.to_traversal(gc=FRONT)
     follow_face(d, 2.0)
-    edge = None
-    for _ in range(8):
-        d.step(f=(-1.0, 0.0), gc=(False, False, False, True), pos=d.move([0, 0.0024]))
-        edge = rim_point_w(d, FR)
+    edge = trail_to_the_end(d)
     assert d.fsm._past_end
     d.step(f=(0.0, 0.0), gc=(True, False, False, False), pos=d.move([0, 0.0024]))
     for _ in range(10):
@@ -583,14 +647,14 @@ def test_snamd_pivot_about_the_edge_with_the_trailing_guard():
         sp = out.setpoint_xy_m
         arm = sp - edge
         # the centre orbits the edge at a fixed radius, locked to the (clockwise) yaw
-        assert np.linalg.norm(arm) == pytest.approx(radius, abs=1e-9)
+        assert np.linalg.norm(arm) == pytest.approx(radius, abs=1e-6)   # (the face fit)
         rel_b = rot_body_to_world(out.yaw_sp_rad).T @ arm
         lock = rel_b if lock is None else lock
         np.testing.assert_allclose(rel_b, lock, atol=1e-9)
         assert angle_diff(out.yaw_sp_rad, yaw_start) == pytest.approx(-n * step, abs=1e-9)
         # velocity feed-forward: clockwise tangent, |v| = psi_dot_c r; yaw-rate ff likewise
         np.testing.assert_allclose(out.vel_ff_xy_m_s, -d.th.turn_rate_rad_s * rot90(arm),
-                                   atol=1e-12)
+                                   atol=1e-6)
         assert cross(arm, out.vel_ff_xy_m_s) < 0.0
         if n > 1:                               # (the first: from the traversal setpoint)
             np.testing.assert_allclose(out.setpoint_xy_m - prev_sp, out.vel_ff_xy_m_s * DT,
@@ -599,13 +663,13 @@ def test_snamd_pivot_about_the_edge_with_the_trailing_guard():
         # the gentle push keeping the pivot guard on the edge: towards the edge
         c_w = d.pos + d.rot @ d.geom.guard_centres_body_m()[FR]
         u = (edge - c_w) / np.linalg.norm(edge - c_w)
-        np.testing.assert_allclose(out.acc_ff_xy_m_s2, d.fsm.PIVOT_PUSH_N / m * u, atol=1e-12)
+        np.testing.assert_allclose(out.acc_ff_xy_m_s2, d.fsm.PIVOT_PUSH_N / m * u, atol=1e-6)
         prev_sp = sp.copy()
         d.track()
         # a vehicle on the orbit keeps the trailing guard on the edge: its centre stays
         # where it was relative to the edge, pressed on
         c_w = d.pos + d.rot @ c_b
-        assert np.linalg.norm(c_w - edge) == pytest.approx(guard_to_edge, abs=1e-9)
+        assert np.linalg.norm(c_w - edge) == pytest.approx(guard_to_edge, abs=1e-6)
     assert angle_diff(d.yaw, yaw_start) == pytest.approx(-149 * step, abs=1e-9)   # ~44 deg
 
 
@@ -698,18 +762,43 @@ def test_snamd_pivot_also_ends_on_a_press_or_a_blocked_yaw(how):
         assert d.th.turn_min_deg <= turned <= d.th.turn_min_deg + 5.5
 
 
+def test_snamd_pivot_a_body_lagging_but_turning_is_not_blocked():
+    """A turn begun with the body still yawing the other way off the face lags the command
+    by 20 deg, but turns with it: that is no next face (lock-step box: one taken at 45 deg
+    was free air, and the mission gave up). Only a body that stops turning is blocked."""
+    d, _, _ = run_to_pivot(0.4)
+    d.track()
+    rate = d.th.turn_rate_rad_s
+    lag = math.radians(20.0)
+    n = 0
+    while math.degrees(d.fsm.turned_rad) < d.th.turn_min_deg + 15.0:
+        out = d.step(yaw_rate=-rate, yaw=d.yaw)
+        assert out.state == State.TACTILE_TURNING, out.events
+        d.track()
+        d.yaw = float(out.yaw_sp_rad) + lag        # 20 deg behind, at the commanded rate
+        n += 1
+        assert n < 400
+    for _ in range(int(d.fsm.NEXT_FACE_S / DT) + 2):   # now it stops: blocked
+        out = d.step(yaw_rate=0.0, yaw=d.yaw)
+        if out.state != State.TACTILE_TURNING:
+            break
+    assert out.state == State.TACTILE_TRAVERSAL
+    assert "next face: yaw blocked" in out.events[-1]
+
+
 def test_snamd_pivot_past_turn_max_recovers_then_explores_towards_the_wall():
     yaw0 = 0.4
     d, _, _ = run_to_pivot(yaw0)
     cn_w, lam_w = rot_body_to_world(yaw0) @ AXES["+X"], rot_body_to_world(yaw0) @ AXES["+Y"]
     d.track()
     n = 0
+    n_max = math.radians(d.th.turn_max_deg) / d.th.turn_rate_rad_s / DT + 10
     while d.out.state == State.TACTILE_TURNING:
         d.step()
         n += 1
         if d.out.state == State.TACTILE_TURNING:
             d.track()
-        assert n < 700
+        assert n < n_max
     out = d.out
     assert out.state == State.RECOVER
     assert f"turned {d.th.turn_max_deg:g} deg without contact" in out.events[-1]
