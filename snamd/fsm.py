@@ -63,9 +63,13 @@ The ``snamd`` profile keeps those states and adds:
   radius from that guard's centre), the guard pressed on it, with velocity and yaw-rate
   feed-forward; it ends when the next face touches the leading guard (pushed from the C_n
   side: pushed from ahead it is only brushing an edge, e.g. a thin wall's end, on the way
-  round), stops the turn or presses harder than f_psi0, after at least ``turn_min_deg``;
-  past ``turn_max_deg`` ->
-  Recover. snamd does not use the yaw-rate trigger: it does not wait for the spin;
+  round), stops the turn (the body lagging and no longer turning) or presses harder than
+  f_psi0, after at least ``turn_min_deg``; past ``turn_max_deg`` (210 deg: a thin wall's
+  far side is reached only at 180 deg) -> Recover. The edge is where the leading guard
+  left the face: a contact lost with the trailing guard short of that point slides on to
+  it first; the face line is the one through the touching guard's centres (the body is
+  not always square to the face). snamd does not use the yaw-rate trigger: it does not
+  wait for the spin;
 * Recover: no new ground covered for ``stuck_time_s`` of traversal, a turn that found no
   face, or a guard caught in a gap narrower than the vehicle (the face ended under the
   leading guard and something is right ahead of it) -> back away from the last face
