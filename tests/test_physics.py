@@ -670,3 +670,26 @@ def test_the_accelerometer_reads_the_bodys_acceleration_less_gravity_in_the_body
     off = Sensors(SensorConfig(odom_vel_delay_s=0.0), VEH, seed=0)       # the default
     assert off.odometry(0.0, st, q).specific_force_body_m_s2 is None
 
+
+
+# a configuration met in lock-step corners, seed 0: the leading guard (guard1) just touching
+# the 5 mm end cylinder of the diagonal panel (obs0_6) as it rolls past the panel's end
+_AT_A_WALLS_END_QPOS = [-0.6452655678236298, 1.712091792673782, -1.1108772457108125,
+                        -0.07570415515967915, 0.007955874525890598, 0.0013352293595175508,
+                        0.0002691852019836417]
+
+
+def test_a_guard_touching_a_walls_end_is_not_read_deep_inside_it():
+    """MuJoCo's native CCD reads this touch as the guard 24.3 mm inside the end cylinder
+    (the next step's 496 N flung the vehicle off at 0.8 m/s and lost the mission); the
+    simulator uses libccd, which reads it as the touch it is. A MuJoCo release whose
+    collider regresses here fails this test."""
+    sim = XplorerSim(load_world("corners"), VEH, PHYS)
+    sim.data.qpos[:] = _AT_A_WALLS_END_QPOS
+    sim.data.qvel[:] = 0.0
+    mujoco.mj_forward(sim.model, sim.data)
+    dists = [sim.data.contact[c].dist for c in range(sim.data.ncon)]
+    assert len(dists) == 2                                 # guard0 on the panel, guard1 its end
+    assert min(dists) > -1e-4
+    sim.step(np.zeros(2), 0.0)
+    assert np.hypot(*sim.total_contact_force_world_n()) < 5.0
