@@ -55,6 +55,7 @@ FILE_TIERS: dict[str, str] = {
     "test_worldgen.py": "unit",
     "test_replay.py": "sim",
     "test_sim_missions.py": "sim",
+    "test_mujoco_releases.py": "sim",
     "test_world_slice.py": "sim",
     "test_arm_calibrate.py": "unit",
     "test_calibrate_cli.py": "mavlink",
