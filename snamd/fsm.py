@@ -916,8 +916,14 @@ class SnamFsm:
                 # the edge is where the last guard to touch (the trailing one, normally)
                 # leaves the face
                 self._edge_guard = trail if trail_touch else lead
+                # (the face line is learnt before the face's end; the fit takes the trailing
+                # guard's centres past it too: it is on the face until the edge, and on a
+                # 0.3 m face, the lead guard gone at once, that is most of what there is -
+                # PX4 over HIL, slot_guard: a face frame 12 deg off the face put the pivot
+                # 4.8 cm inside the block, and the mission gave up)
                 self._edge_w = self._edge_from_guard(pos, rot, self._edge_guard, inp.bend_rad,
-                                                     settled and not self._past_end)
+                                                     settled and not self._past_end,
+                                                     fit=settled)
             if lead_touch and gc is not None and settled:
                 # (once conformed: rolling round a short face's end before that, the lead
                 # guard's edge, in a frame not yet the face's, was 6 cm beyond it)
@@ -974,7 +980,8 @@ class SnamFsm:
         self.t_state = t
 
     def _edge_from_guard(self, pos: np.ndarray, rot: np.ndarray, guard: int,
-                         bend_rad: np.ndarray | None, learn: bool) -> np.ndarray:
+                         bend_rad: np.ndarray | None, learn: bool,
+                         fit: bool = False) -> np.ndarray:
         """Where the face ends, if it ends now: the point of the face line at one guard
         radius from the guard's centre, on the side it came from.
 
@@ -999,6 +1006,7 @@ class SnamFsm:
             self._face_n = rim_n if self._face_n is None else \
                 self._face_n + self.FACE_LEARN_GAIN * (
                     min(rim_n, self._face_n + self.FACE_CREEP_M) - self._face_n)
+        if (learn or fit) and self._face_fit is not None:
             self._face_fit.add(c_w)
         face_n = self._face_n if self._face_n is not None else rim_n
         line = self._fitted_face(cn_w, lam_w)

@@ -599,6 +599,36 @@ def test_contact_lost_short_of_where_the_leading_guard_left_slides_on_to_it():
     assert d.fsm._pivot_guard == FR
 
 
+def test_a_short_face_seen_askew_is_fitted_through_the_trailing_guards_centres():
+    """A 0.35 m face just after a turn, the body 12 deg off it, the leading guard gone at
+    once: only the trailing guard follows it, and the face line learnt before the face's
+    end (settled, 0.12-0.2 m) spans too little to fit. PX4 over HIL, slot_guard: the line
+    along the askew body put the pivot 4.8 cm inside the block. The fit takes the trailing
+    guard's centres past the face's end as well (it is on the face until the edge): the
+    pivot lies on the true face line."""
+    yaw0, tilt = 0.4, math.radians(12.0)
+    d = Drive("snamd", pos=(1.0, 2.0), yaw=yaw0 + tilt)     # the body 12 deg off the face
+    lam_f = rot_body_to_world(yaw0) @ AXES["+Y"]
+    cn_f = rot_body_to_world(yaw0) @ AXES["+X"]
+    r = d.geom.guard_radius_m
+    trail_only = (False, False, False, True)
+    d.to_traversal(gc=FRONT)
+    c_fr = d.geom.guard_centres_body_m()[FR]
+    face_point = d.pos + d.rot @ c_fr + r * cn_f          # where the trailing guard touches
+    for _ in range(3):
+        d.step(f=(-1.2, 0.0), gc=FRONT, pos=d.pos + STEP_M * lam_f)
+    for _ in range(int(0.35 / STEP_M)):                   # the face, under the trailing guard
+        out = d.step(f=(-1.2, 0.0), gc=trail_only, pos=d.pos + STEP_M * lam_f)
+        assert out.state == State.TACTILE_TRAVERSAL
+    assert d.fsm._past_end
+    for _ in range(10):
+        out = d.step(f=(0.0, 0.0), gc=NONE, pos=d.pos + STEP_M * lam_f)
+        if out.state == State.TACTILE_TURNING:
+            break
+    assert out.state == State.TACTILE_TURNING
+    assert abs(float((d.fsm._pivot_w - face_point) @ cn_f)) < 0.005
+
+
 def test_a_leading_guard_blip_past_the_face_end_does_not_move_the_edge():
     """Past the face's end the leading guard is out beyond the edge. PX4 over HIL: as the
     trailing guard let go, the leading arm read one tick of contact, the edge was taken
