@@ -924,7 +924,7 @@ class SnamFsm:
                 self._edge_w = self._edge_from_guard(pos, rot, self._edge_guard, inp.bend_rad,
                                                      settled and not self._past_end,
                                                      fit=settled)
-            if lead_touch and gc is not None and settled:
+            if lead_touch and settled:
                 # (once conformed: rolling round a short face's end before that, the lead
                 # guard's edge, in a frame not yet the face's, was 6 cm beyond it)
                 self._lead_edge_w = self._edge_from_guard(pos, rot, lead, inp.bend_rad, False)
@@ -979,6 +979,11 @@ class SnamFsm:
         self._face_start_xy: np.ndarray | None = None
         self.t_state = t
 
+    def _guard_centre_w(self, pos: np.ndarray, rot: np.ndarray, guard: int,
+                        bend_rad: np.ndarray | None = None) -> np.ndarray:
+        """Guard ``guard``'s centre, world frame, for the arms' bends (rest when None)."""
+        return pos + rot @ self.geom.guard_centres_body_m(bend_rad)[guard]
+
     def _edge_from_guard(self, pos: np.ndarray, rot: np.ndarray, guard: int,
                          bend_rad: np.ndarray | None, learn: bool,
                          fit: bool = False) -> np.ndarray:
@@ -991,8 +996,7 @@ class SnamFsm:
         line is learnt (``learn``) while the guard slides on it in steady contact.
         """
         g = self.geom
-        b = None if bend_rad is None else np.nan_to_num(bend_rad)
-        c_w = pos + rot @ g.guard_centres_body_m(b)[guard]
+        c_w = self._guard_centre_w(pos, rot, guard, bend_rad)
         # the face's own frame, fixed when the face is first learnt (the body itself may be
         # deflected, and turning the frame about the world origin would move the line)
         if self._face_frame is None and learn:
@@ -1069,8 +1073,7 @@ class SnamFsm:
         s_lead = float(self._lead_edge_w @ lam_w)
         if float(self._edge_w @ lam_w) >= s_lead - self.EDGE_SHORT_M:
             return False                       # the trailing guard left where the lead did
-        b = None if inp.bend_rad is None else np.nan_to_num(inp.bend_rad)
-        c_w = pos + rot @ self.geom.guard_centres_body_m(b)[self._trailing_guard()]
+        c_w = self._guard_centre_w(pos, rot, self._trailing_guard(), inp.bend_rad)
         if float(c_w @ lam_w) < s_lead and self.lost_s < self.SLIDE_TO_EDGE_S:
             return True
         self._edge_w, self._edge_guard = self._lead_edge_w, self._trailing_guard()
@@ -1153,7 +1156,7 @@ class SnamFsm:
         # may already have rolled some way round the edge: any rim point can be the pivot),
         # pressed 1 cm further onto the edge
         guard = self._edge_guard
-        c_w = pos + rot0 @ self.geom.guard_centres_body_m()[guard]
+        c_w = self._guard_centre_w(pos, rot0, guard)
         to_edge = p - c_w
         n = float(np.linalg.norm(to_edge))
         press = to_edge / n * self.PIVOT_PRESS_M if n > 1e-6 else np.zeros(2)
@@ -1242,7 +1245,7 @@ class SnamFsm:
         self.yaw_rate_ff = rate
         if self.ctl.force_feedforward:
             # keep the pivot guard on the edge: push from its centre towards the edge, gently
-            c_w = pos + rot @ self.geom.guard_centres_body_m()[self._pivot_guard]
+            c_w = self._guard_centre_w(pos, rot, self._pivot_guard)
             d = self._pivot_w - c_w
             n = float(np.linalg.norm(d))
             if n > 1e-6:

@@ -246,6 +246,8 @@ class RunningLine:
         self.sx = self.sy = self.sxx = self.sxy = self.syy = 0.0
         self.smin, self.smax = math.inf, -math.inf
         self._o = (0.0, 0.0)       # the sums are taken about the first point: no cancellation
+        self._fit: tuple[tuple[np.ndarray, np.ndarray], float] | None = None
+        self._fit_n = -1           # the point count _fit was computed at
 
     def add(self, p: np.ndarray) -> None:
         if self.n == 0:
@@ -266,7 +268,13 @@ class RunningLine:
         return self.smax - self.smin if self.n else 0.0
 
     def fit(self) -> tuple[tuple[np.ndarray, np.ndarray], float] | None:
-        """((centroid, unit direction), spread across / spread along), or None."""
+        """((centroid, unit direction), spread across / spread along), or None; computed
+        once per point added (the state machine asks for both guards' edges in a tick)."""
+        if self._fit_n != self.n:
+            self._fit, self._fit_n = self._compute_fit(), self.n
+        return self._fit
+
+    def _compute_fit(self) -> tuple[tuple[np.ndarray, np.ndarray], float] | None:
         if self.n < 5:
             return None
         cx, cy = self.sx / self.n, self.sy / self.n
