@@ -56,7 +56,9 @@ The ``snamd`` profile keeps those states and adds:
 * a moving carrot along lambda at ``traverse_speed_m_s`` instead of a setpoint always
   d_step ahead, so the speed does not depend on the autopilot's position gain;
 * a held yaw in Traversal after the settle time (turned only by the wall's direction as
-  measured from the path), so a single guard's moment does not spin the vehicle;
+  measured from the path, and once, by more than a path span would turn it, squared to the
+  face line fitted to the touching guards' centres, when that is a line), so a single
+  guard's moment does not spin the vehicle;
 * pivoting on outer corners: the leading guard leaves the face at its end, the vehicle
   slides on with a light touch until the trailing guard leaves it too (contact lost), then
   Tactile Turning turns clockwise at psi_dot_c about the edge (the face line one guard
@@ -68,8 +70,11 @@ The ``snamd`` profile keeps those states and adds:
   far side is reached only at 180 deg) -> Recover. The edge is where the leading guard
   left the face: a contact lost with the trailing guard short of that point slides on to
   it first; the face line is the one through the touching guard's centres (the body is
-  not always square to the face). snamd does not use the yaw-rate trigger: it does not
-  wait for the spin;
+  not always square to the face). An end read too early is taken back (axis normal): the
+  leading guard back on the face, pushed from the face's side, or the trailing guard's
+  centre gone on in a straight line a guard spacing plus ``FACE_GOES_ON_M`` since (a body
+  turned off the face lifts the leading guard mid-face). snamd does not use the yaw-rate
+  trigger: it does not wait for the spin;
 * Recover: no new ground covered for ``stuck_time_s`` of traversal, a turn that found no
   face, or a guard caught in a gap narrower than the vehicle (the face ended under the
   leading guard and something is right ahead of it) -> back away from the last face
@@ -88,9 +93,10 @@ The ``snamd`` profile keeps those states and adds:
   least ``loop_min_travel_m`` in contact, having been at least ``loop_min_extent_m`` from
   it (2 m of pivots and recoveries round the first contact in an acute corner of a room
   once closed a "loop" with no map) -> Done (loop closed), after ``loop_overlap_m`` more
-  in contact (0 by default; the explore mission's circles go 0.5 m on, because mapping
-  starts only once the first Turning is done, so the arc round the first touch is
-  otherwise left out of the map);
+  in contact (0.5 m; the thesis profile 0): the first face is touched before the mapping
+  settles (an oblique first contact, the vehicle still conforming), and without the
+  overlap it is left out of the map (generated worlds, 100 flights: 71 -> 75 succeeded,
+  round outlines 16 -> 18 of 20);
 * explicit end reasons (loop closed, max time, stuck gave up, fault, stopped).
 
 Facts from the thesis lab's code that the thesis leaves out, and what is done with them:
@@ -826,7 +832,6 @@ class SnamFsm:
         else:
             lam_axis = self.lam[1]
             new_cn = contact_normal_from_force(f, th.f_contact_n, lam_axis)
-            wall_ahead = False
             if (new_cn is not None and not self.thesis_turning
                     and inp.t_s - self.t_state < th.contact_settle_s
                     and abs(float(f @ self.lam_b)) <= abs(float(f @ self.cn_b))):
@@ -836,6 +841,7 @@ class SnamFsm:
                 # concave corner, then a give-up, in 2 seeds of 10). While it conforms, a
                 # wall ahead is a push from ahead that outweighs the push from the face
                 new_cn = None
+            wall_ahead = False
         if (not self.thesis_turning and self._past_end and self._face_followed(pos)
                 and new_cn == self.lam and not wall_ahead):
             # the face ended under the leading guard and something is right ahead of it:
@@ -878,6 +884,7 @@ class SnamFsm:
             gc = inp.guard_contact
             trail, lead = self._trailing_guard(), self._leading_guard()
             if gc is not None:
+                self._lead_on_s = self._lead_on_s + inp.dt_s if gc[lead] else 0.0
                 if gc[lead]:
                     self._lead_touched, self._lead_lost_s = True, 0.0
                 elif self._lead_touched:
@@ -901,10 +908,19 @@ class SnamFsm:
                 # min_guard_force_n, the face mostly unmapped). The continuous normal keeps
                 # the early end: it clears itself when the guard touches again, and a
                 # generated circle gave up without it
-                self._past_end = (self._past_end and not (self.continuous and gc[lead])) or (
+                was_past = self._past_end
+                # (axis: the leading guard back on the face, pushed from the face's side
+                # for LEAD_ON_S with the body not twisted, says the face goes on too)
+                back_on = bool(gc[lead]) and (self.continuous or (
+                    self._lead_on_s >= self.LEAD_ON_S and self._twist_s == 0.0
+                    and self._pushed_by_face(inp, lead)))
+                self._past_end = (self._past_end and not back_on) or (
                     self._lead_touched and self._lead_lost_s >= th.contact_lost_s
                     and (self.continuous or self._face_followed(pos))) or (
                     self._twist_s >= self.TWIST_S)
+                if self._past_end and not was_past and not self.continuous:
+                    self._end_path = RunningLine(self._face_frame[1] if self._face_frame
+                                                 is not None else rot @ self.lam_b)
                 trail_touch = bool(gc[trail])
             else:
                 trail_touch = in_contact
@@ -928,6 +944,15 @@ class SnamFsm:
                 # (once conformed: rolling round a short face's end before that, the lead
                 # guard's edge, in a frame not yet the face's, was 6 cm beyond it)
                 self._lead_edge_w = self._edge_from_guard(pos, rot, lead, inp.bend_rad, False)
+            if trail_touch and self._face_goes_on(
+                    self._guard_centre_w(pos, rot, trail, inp.bend_rad)):
+                # the "end" was none: the face goes on under the trailing guard well past
+                # where the leading guard left it (the body turned off the face lifts the
+                # leading guard: generated rooms, 22 deg off a wall, its loss read as the
+                # end, the rest slid along unaligned with a light touch, and the room's
+                # corner read as a gap at the end of it). Back to following the face.
+                self._past_end, self._lead_touched, self._lead_lost_s = False, False, 0.0
+                self._twist_s, self._lead_edge_w, self._end_path = 0.0, None, None
             if settled and self.lost_s >= th.contact_lost_s and not (
                     self._edge_w is not None and self._slide_to_the_lead_edge(pos, rot, inp)):
                 if self._edge_w is not None:
@@ -972,7 +997,9 @@ class SnamFsm:
         self._face_fit: RunningLine | None = None
         self._lead_touched = False
         self._lead_lost_s = 0.0
+        self._lead_on_s = 0.0
         self._past_end = False
+        self._end_path: RunningLine | None = None
         self._twist_s = 0.0
         self._hit_s = None
         self._guard_ahead_s, self._ahead_on_face = 0.0, False
@@ -1047,8 +1074,40 @@ class SnamFsm:
         n = n if float(n @ cn_w) >= 0.0 else -n
         return n, u, float(c0 @ n) + self.geom.guard_radius_m
 
+    def _face_fit_spread_m(self) -> float:
+        """RMS distance of the face fit's points from its line (inf with no fit)."""
+        fit = None if self._face_fit is None else self._face_fit.fit()
+        return math.inf if fit is None else fit[1] * self._face_fit.span / math.sqrt(12.0)
+
     EDGE_SHORT_M = 0.05
     SLIDE_TO_EDGE_S = 3.0
+
+    def _pushed_by_face(self, inp: FsmInput, guard: int) -> bool:
+        """The arm model says the face (the C_n side) pushes ``guard``, not a wall ahead:
+        its contact normal within ``AHEAD_GUARD_DEG`` of -C_n."""
+        gn = inp.guard_normal_body
+        return gn is not None and float(gn[guard] @ self.cn_b) < -self._ahead_cos
+
+    def _face_goes_on(self, trail_centre_w: np.ndarray) -> bool:
+        """Axis normal, past the face's end, the trailing guard touching: has its centre
+        gone on along a straight line for a guard spacing plus ``FACE_GOES_ON_M`` since the
+        end was read? Then the face did not end there.
+
+        A guard on a face keeps its centre one radius from it, so on a face that goes on the
+        centre's path is a straight line (spread across it under ``STRAIGHT_RATIO`` of the
+        spread along). At a true end the trailing guard reaches the edge within a guard
+        spacing and rolls round it onto the next face: its path bends (even round a shallow
+        vertex it keeps touching, so a touch alone does not tell; generated heptagon, 51 deg
+        turns)."""
+        if self._end_path is None or not self._past_end:
+            return False
+        self._end_path.add(trail_centre_w)
+        c = self.geom.guard_centres_body_m()
+        spacing = float((c[self._leading_guard()] - c[self._trailing_guard()]) @ self.lam_b)
+        if self._end_path.span < spacing + self.FACE_GOES_ON_M:
+            return False
+        fit = self._end_path.fit()
+        return fit is not None and fit[1] <= self.STRAIGHT_RATIO
 
     def _slide_to_the_lead_edge(self, pos: np.ndarray, rot: np.ndarray,
                                 inp: FsmInput) -> bool:
@@ -1092,6 +1151,7 @@ class SnamFsm:
         if self._yaw_hold is None:
             self._yaw_hold = self.yaw_adm.value_unwrapped
             self._yaw_target = self._yaw_hold
+            self._fit_aligned = False
             self._yaw_int = 0.0
             self._path = []
         if not self._path:
@@ -1107,8 +1167,32 @@ class SnamFsm:
                                float(ax @ self.cn_b))
             self._yaw_target = self._yaw_hold + angle_diff(inp.yaw_rad + delta,
                                                            wrap_2pi(self._yaw_hold))
-        elif in_contact and not self._past_end:    # past the end the path says nothing
-            self._path.append((float(pos @ lam_w), float(pos @ cn_w)))
+        else:
+            ff = None if self._fit_aligned or self._face_frame is None else \
+                self._fitted_face(*self._face_frame)
+            if ff is not None and self._face_fit_spread_m() <= self.FIT_ALIGN_SPREAD_M:
+                # the first face line fitted to the touching guards' centres is the wall's
+                # direction at once, whichever guard touches: the body is squared to it
+                # (generated rooms: back on a wall 22 deg off it, the path's 8 deg per
+                # 0.25 m had not squared the body when the leading guard lifted, 1.5 m on,
+                # and the face read as ended). Once only, and only past what one path span
+                # would turn (ALIGN_STEP_MAX_DEG): on a curve the fit is a chord's
+                # direction, 2-4 deg behind the tangent, and taking it lost 6 % of a
+                # generated ellipse; the path's slope follows the curve. And only from a
+                # line: centres spread across it by more than FIT_ALIGN_SPREAD_M are the
+                # conforming after an oblique impact (a heptagon at 45 deg incidence: 6 mm,
+                # a 16 deg turn the wrong way, a false concave corner, a give-up). Past a
+                # read end too: the line is the face's up to there, and a body 13 deg off
+                # it lifts the leading guard, the end read then being a false one (box)
+                self._fit_aligned = True
+                u = ff[1]
+                want = math.atan2(u[1], u[0]) - math.atan2(self.lam_b[1], self.lam_b[0])
+                d = angle_diff(want, wrap_2pi(self._yaw_target))
+                if abs(d) > math.radians(self.ALIGN_STEP_MAX_DEG):
+                    self._yaw_target += d
+                    self._path = []
+            elif in_contact and not self._past_end:    # past the end the path says nothing
+                self._path.append((float(pos @ lam_w), float(pos @ cn_w)))
         if len(self._path) >= self.ALIGN_MIN_SAMPLES:
             sv = np.asarray(self._path)
             span = sv[:, 0].max() - sv[:, 0].min()
@@ -1138,6 +1222,7 @@ class SnamFsm:
     ALIGN_STEP_MAX_DEG = 8.0       # the largest turn one fitted span may ask for
     ALIGN_SPAN_M = 0.25
     ALIGN_RATE_RAD_S = 0.15
+    FIT_ALIGN_SPREAD_M = 0.002     # the face fit squares the body only if this straight
 
     def _start_pivot(self, inp: FsmInput, pos: np.ndarray, events: list[MissionEvent]) -> None:
         """The face ended: pivot clockwise about its edge, where the guard last touched.
@@ -1167,6 +1252,9 @@ class SnamFsm:
         self._start_turning(inp.t_s, -1.0, events, "wall ended", Event.WALL_ENDED)
 
     GOOD_FACE_M = 0.2
+    LEAD_ON_S = 0.1                # axis: the leading guard back on the face this long
+    FACE_GOES_ON_M = 0.1           # axis: the trailing guard this far past the lead's edge
+    STRAIGHT_RATIO = 0.03          # ... on a straight line: spread across / along at most
     FACE_LEARN_GAIN = 0.05         # per tick, the face line's running estimate
     FACE_CREEP_M = 0.002           # the most it may move outwards per tick
     NEXT_FACE_S = 0.3              # a blocked yaw or a press held this long: the next face

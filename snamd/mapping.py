@@ -120,7 +120,8 @@ class ContactMapper:
        guard rolls round the edge for a few centimetres while the arm model, which takes
        the normal along C_n, puts the point on the rim beyond the edge. So a guard's
        points are held until the same guard has touched again ``CONFIRM_M`` further along
-       lambda, and dropped if it leaves the face first.
+       lambda, and dropped if it leaves the face first (for more than ``BREAK_M`` of the
+       vehicle's travel: a guard sharing the load flickers on and off a face).
     2. What is left of a roll still reaches a centimetre or two past the edge, more than
        the 1 % a box's dimensions are measured to. But the edge is where the face's line
        meets the next face's line, and both lines are known to a millimetre. So the last
@@ -132,6 +133,7 @@ class ContactMapper:
     """
 
     CONFIRM_M = 0.05
+    BREAK_M = 0.03
     TAIL_M = 0.12
     LINE_M = 0.10
     EDGE_MARGIN_M = 0.0
@@ -150,6 +152,7 @@ class ContactMapper:
         self.cells: set[tuple[int, int]] = set()
         self._face: int | None = None
         self._pending: dict[int, list[tuple[float, np.ndarray]]] = {}
+        self._off_xy: dict[int, np.ndarray] = {}    # where a pending guard let go
         # current face: its direction, its points (for its line), and held points
         self._lam_w: np.ndarray | None = None
         self._face_pts: list[np.ndarray] = []
@@ -209,6 +212,7 @@ class ContactMapper:
                 for lst in self._pending.values():
                     confirmed += [p for _, p in lst]
             self._pending = {}
+            self._off_xy = {}
             self._end_face(out, confirmed)
             # those were the old face's: added to the new one as well, they put the old
             # wall into the new face's line, which then never fitted and never cut a corner
@@ -219,8 +223,20 @@ class ContactMapper:
             self._head_s = None
         touching = set(int(i) for i in idx)
         for g in list(self._pending):
-            if g not in touching:         # left the face before confirming: edge roll-off
+            if g in touching:
+                self._off_xy.pop(g, None)
+                continue
+            # left the face before confirming: edge roll-off. A break shorter than
+            # BREAK_M of the vehicle's travel is not: a guard sharing a face's load with
+            # another flickers on and off it (a room's corner, the vehicle creeping out of
+            # it: the new face's trailing guard touched for 1.2 s over 3.4 cm, paused, and
+            # every time its points went; 80 % of what the rooms missed was just after a
+            # concave corner). A roll-off's stray points beyond the edge are the corner
+            # cut's (filter 2) and the straight filter's to drop.
+            off = self._off_xy.setdefault(g, pos[:2].copy())
+            if float(np.linalg.norm(pos[:2] - off)) > self.BREAK_M:
                 del self._pending[g]
+                del self._off_xy[g]
         for g, p in zip(idx, w, strict=True):
             along = float(p[:2] @ (self._lam_w if self.along_face else lam_w))
             lst = self._pending.setdefault(int(g), [])
@@ -339,7 +355,7 @@ class ContactMapper:
         """Release every held point (end of the mission)."""
         out: list = []
         pending = [p for lst in self._pending.values() for _, p in lst]
-        self._pending = {}
+        self._pending, self._off_xy = {}, {}
         self._add_to_face(pending, out)
         if self._prev is not None:
             out += self._prev[2]

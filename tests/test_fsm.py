@@ -648,6 +648,146 @@ def test_a_leading_guard_blip_past_the_face_end_does_not_move_the_edge():
     np.testing.assert_allclose(d.fsm._pivot_w, edge, atol=1e-9)
 
 
+def _past_a_read_end(turn_deg: float) -> tuple[Drive, list[bool]]:
+    """A face followed 2 s, the leading guard lifts (the end is read), and the trailing
+    guard slides on in contact a guard spacing plus FACE_GOES_ON_M and more: straight on
+    (``turn_deg`` 0), or rolling round a vertex there onto a face turned away by
+    ``turn_deg``. Returns the drive and past_end after each tick."""
+    d = Drive("snamd", pos=(1.0, 2.0), yaw=0.4)
+    d.to_traversal(gc=FRONT)
+    follow_face(d, 2.0)
+    trail_only = (False, False, False, True)
+    while not d.fsm._past_end:
+        d.step(f=(-1.0, 0.0), gc=trail_only, pos=d.move([0, STEP_M]))
+    c = d.geom.guard_centres_body_m()
+    spacing = float(c[FL][1] - c[FR][1])
+    r = d.geom.guard_radius_m
+    vertex_s = spacing - 0.05                 # the trailing guard's centre reaches it here
+    turn = math.radians(turn_deg)
+    c0 = d.pos + d.rot @ c[FR]
+    lam_w, cn_w = d.rot @ AXES["+Y"], d.rot @ AXES["+X"]
+    hist = []
+    n = int((spacing + d.fsm.FACE_GOES_ON_M + 0.05) / STEP_M)
+    for k in range(1, n + 1):
+        s_k = k * STEP_M
+        if s_k <= vertex_s or turn == 0.0:
+            centre = c0 + s_k * lam_w
+        else:                                 # round the vertex (radius r), then along
+            a = min((s_k - vertex_s) / r, turn)
+            centre = c0 + vertex_s * lam_w + r * (math.sin(a) * lam_w
+                                                  + (1 - math.cos(a)) * cn_w)
+            rest = s_k - vertex_s - r * a
+            if rest > 0:
+                centre = centre + rest * (math.cos(turn) * lam_w + math.sin(turn) * cn_w)
+        out = d.step(f=(-1.0, 0.0), gc=trail_only, pos=centre - d.rot @ c[FR])
+        assert out.state == State.TACTILE_TRAVERSAL
+        hist.append(bool(d.fsm._past_end))
+    return d, hist
+
+
+def test_a_face_that_goes_on_under_the_trailing_guard_was_not_ended():
+    """The leading guard lifts off a face that goes on (the body turned off it: generated
+    rooms, 22 deg off a wall after a recovery): its loss reads as the face's end, but the
+    trailing guard then slides on along the same straight line a guard spacing plus
+    FACE_GOES_ON_M: the face did not end, and is pressed at f_des again, not at the light
+    touch of a face's end. Rolling round a vertex there instead (a heptagon's 51 deg, even
+    a shallow 20 deg), the guard still touches but its path bends: the end stands."""
+    d, hist = _past_a_read_end(0.0)
+    c = d.geom.guard_centres_body_m()
+    ticks = int((float(c[FL][1] - c[FR][1]) + d.fsm.FACE_GOES_ON_M) / STEP_M)
+    assert all(hist[:ticks - 2]) and not hist[-1]
+    for turn_deg in (51.4, 20.0):
+        _, hist = _past_a_read_end(turn_deg)
+        assert all(hist), turn_deg
+
+
+def test_a_false_end_read_from_the_first_impact_is_cleared_as_the_face_goes_on():
+    """The first impact bends the leading guard for a tick or two and it bounces off: once
+    the face has been followed GOOD_FACE_M its loss reads as the end before the face frame
+    is even learnt (generated rectangle, 42 deg incidence: the whole first face slid along
+    at the light touch, 0.5 N, and left unmapped). The trailing guard, still on the face a
+    guard spacing plus FACE_GOES_ON_M further, clears it."""
+    d = Drive("snamd", pos=(1.0, 2.0), yaw=0.4)
+    d.to_traversal(gc=FRONT)
+    for _ in range(2):                        # the impact: both guards, two ticks
+        d.step(f=(-2.0, 0.0), gc=FRONT, pos=d.move([0, STEP_M]))
+    trail_only = (False, False, False, True)
+    c = d.geom.guard_centres_body_m()
+    spacing = float(c[FL][1] - c[FR][1])
+    ticks = 0
+    while not d.fsm._past_end:
+        out = d.step(f=(-1.25, 0.0), gc=trail_only, pos=d.move([0, STEP_M]))
+        assert out.state == State.TACTILE_TRAVERSAL
+        ticks += 1
+        assert ticks < 500
+    assert d.fsm._lead_edge_w is None         # the lead never touched a settled face
+    n = int((spacing + d.fsm.FACE_GOES_ON_M) / STEP_M)
+    for _ in range(n - 2):
+        d.step(f=(-1.25, 0.0), gc=trail_only, pos=d.move([0, STEP_M]))
+    assert d.fsm._past_end
+    for _ in range(4):
+        out = d.step(f=(-1.25, 0.0), gc=trail_only, pos=d.move([0, STEP_M]))
+    assert out.state == State.TACTILE_TRAVERSAL and not d.fsm._past_end
+
+
+def test_the_leading_guard_back_on_the_face_clears_a_read_end():
+    """Past a read end, the leading guard touches again, pushed from the face's side (its
+    arm's contact normal along -C_n) for LEAD_ON_S: the face goes on. Pushed from ahead
+    (the far side of a gap) it does not."""
+    lead_on = int(math.ceil(SnamFsm.LEAD_ON_S / DT)) + 1
+    for normal, cleared in (((1.0, 0.0), True), ((0.0, 1.0), False)):
+        d = Drive("snamd", pos=(1.0, 2.0), yaw=0.4)
+        d.to_traversal(gc=FRONT)
+        follow_face(d, 2.0)
+        for _ in range(6):                    # the lead lifts: the end is read
+            d.step(f=(-1.0, 0.0), gc=(False, False, False, True), pos=d.move([0, STEP_M]))
+        assert d.fsm._past_end
+        gn = np.zeros((4, 2))
+        gn[FL] = (-1.0 * normal[0], -1.0 * normal[1])
+        gn[FR] = (-1.0, 0.0)
+        for _ in range(lead_on):
+            out = d.step(f=(-1.25, 0.0), gc=FRONT, pos=d.move([0, STEP_M]), normals=gn)
+        assert out.state == State.TACTILE_TRAVERSAL
+        assert d.fsm._past_end is not cleared, normal
+
+
+def _lead_on_a_tilted_face(tilt: float, zigzag_m: float = 0.0) -> float:
+    """The leading guard alone slides along a face ``tilt`` off the body's lambda (its
+    centre one radius off the face, ``zigzag_m`` across it every other tick) for 2.5 s.
+    Returns the held yaw's target turn."""
+    yaw0 = 0.4
+    d = Drive("snamd", pos=(1.0, 2.0), yaw=yaw0, mission={"stuck_time_s": 600.0})
+    d.to_traversal(gc=FRONT)
+    # the face runs along lambda turned by tilt towards C_n: the lead guard's centre slides
+    # along it one radius off while the body, not yet turned, keeps its yaw
+    u = d.rot @ np.array([math.sin(tilt), math.cos(tilt)])
+    c_fl = d.geom.guard_centres_body_m()[FL]
+    c0 = d.pos + d.rot @ c_fl
+    lead_only = (True, False, False, False)
+    v = d.cfg.control.traverse_speed_m_s
+    across = d.rot @ AXES["+X"]
+    for k in range(1, int(2.5 / DT)):
+        yaw = float(d.out.yaw_sp_rad) if k > 1 else yaw0
+        wiggle = zigzag_m * (1 if k % 2 else -1) * across
+        d.step(f=(-1.25, 0.0), gc=lead_only, yaw=yaw,
+               pos=c0 + k * v * DT * u + wiggle - rot_body_to_world(yaw) @ c_fl)
+        assert d.out.state == State.TACTILE_TRAVERSAL
+    return angle_diff(wrap_2pi(d.fsm._yaw_target), yaw0)
+
+
+def test_snamd_squares_the_body_to_the_first_fitted_face_line():
+    """Settled on a face 20 deg off the body (only the leading guard touches), the first
+    face line fitted to the touching guard's centres turns the held yaw by the face's
+    angle at once, not by the path's ALIGN_STEP_MAX_DEG per ALIGN_SPAN_M. Centres spread
+    4 mm across their line are no line (the conforming after an oblique impact): only
+    the path's steps turn it."""
+    tilt = math.radians(20.0)
+    # the lambda axis now runs along the face: yaw turned by -20 deg
+    assert _lead_on_a_tilted_face(tilt) == pytest.approx(-tilt, abs=math.radians(2))
+    assert abs(_lead_on_a_tilted_face(tilt, zigzag_m=0.004)) < math.radians(
+        SnamFsm.ALIGN_STEP_MAX_DEG + 1.0)
+
+
 def test_snamd_pivot_about_the_edge_with_the_trailing_guard():
     yaw0 = 0.4
     d, edge, out = run_to_pivot(yaw0)
@@ -1103,7 +1243,8 @@ def circle_loop(profile: str, r: float = 0.382, speed: float = 0.3, t_max: float
 
 
 def test_snamd_loop_closure():
-    d, p0, rows = circle_loop("snamd")
+    # the closure itself, with no overlap after it (snamd goes on 0.5 m by default)
+    d, p0, rows = circle_loop("snamd", mission={"loop_overlap_m": 0.0})
     tol, min_travel = d.cfg.mission.loop_tolerance_m, d.cfg.mission.loop_min_travel_m
     # near the first contact at the start, but too little travel: no closure
     assert rows[0][0] < tol and rows[0][2].state == State.TACTILE_TRAVERSAL
@@ -1121,10 +1262,10 @@ def test_snamd_loop_closure():
 
 
 def test_loop_overlap_goes_on_past_the_closure_by_that_much():
-    """``loop_overlap_m`` (the explore mission's circles): the loop closes at the same
+    """``loop_overlap_m`` (0.5 m in the snamd profile): the loop closes at the same
     place, and the machine goes on in contact that much further before it ends, so the
     arc round the first touch is mapped too."""
-    _, _, plain = circle_loop("snamd")
+    _, _, plain = circle_loop("snamd", mission={"loop_overlap_m": 0.0})
     d, _, rows = circle_loop("snamd", mission={"loop_overlap_m": 0.5})
     closed_arc = next(r[1] for r in plain if r[2].state == State.DONE)
     i = next(i for i, r in enumerate(rows) if r[2].state == State.DONE)
@@ -1137,7 +1278,7 @@ def test_loop_overlap_goes_on_past_the_closure_by_that_much():
 def test_an_overlap_cut_short_still_ends_with_the_loop_closed():
     """Contact lost during the overlap (the machine pivots, turns, recovers): the loop
     had closed, so the mission ends ``loop_closed`` from whichever state it is in."""
-    _, _, plain = circle_loop("snamd")
+    _, _, plain = circle_loop("snamd", mission={"loop_overlap_m": 0.0})
     closed_k = next(k for k, r in enumerate(plain) if r[2].state == State.DONE)
     d = Drive("snamd", pos=(2.0, 1.0), yaw=0.0, mission={"loop_overlap_m": 2.0})
     d.to_traversal()
@@ -1271,16 +1412,22 @@ def test_thesis_traversal_yaw_stays_compliant():
 
 def wall_alignment_run(p0, yaw0: float, alpha: float, seconds: float = 8.0) -> float:
     """A wall ``alpha`` off the body's side: sliding along it (C_n = +X, lambda = +Y), the
-    centre drifts towards C_n by tan(alpha) per metre. The vehicle tracks its yaw setpoint.
-    Returns the final yaw setpoint minus the start yaw."""
+    trailing guard's centre (the rigid guard in contact) stays one radius from the wall,
+    so at the start yaw the vehicle's centre drifts towards C_n by tan(alpha) per metre.
+    The vehicle tracks its yaw setpoint. Returns the final yaw setpoint minus the start
+    yaw."""
     d = Drive("snamd", pos=p0, yaw=yaw0, mission={"stuck_time_s": 600.0})
     d.to_traversal()
     for _ in range(int(round(d.th.contact_settle_s / DT)) + 1):
         d.step(f=(-1.25, 0.0))
     v = d.cfg.control.traverse_speed_m_s
-    drift = rot_body_to_world(yaw0) @ (np.array([math.tan(alpha), 1.0]) * v * DT)
-    for _ in range(int(round(seconds / DT))):
-        out = d.step(f=(-1.25, 0.0), pos=d.pos + drift, yaw=d.out.yaw_sp_rad)
+    c_trail = d.geom.guard_centres_body_m()[FR]
+    c0 = d.pos + d.rot @ c_trail
+    u = rot_body_to_world(yaw0) @ np.array([math.sin(alpha), math.cos(alpha)])
+    for k in range(1, int(round(seconds / DT)) + 1):
+        yaw = d.out.yaw_sp_rad
+        out = d.step(f=(-1.25, 0.0), pos=c0 + k * v * DT * u - rot_body_to_world(yaw) @ c_trail,
+                     yaw=yaw)
         assert out.state == State.TACTILE_TRAVERSAL
     return angle_diff(out.yaw_sp_rad, yaw0)
 

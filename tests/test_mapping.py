@@ -162,6 +162,33 @@ def test_contact_mapper_holds_unconfirmed_points_and_the_face_tail():
     assert len(pts) == 51                                    # one per 1 cm cell, 0 .. 0.50
 
 
+def test_contact_mapper_keeps_a_flickering_guards_points():
+    """A guard sharing a face's load with another flickers on and off it (a room's corner,
+    the vehicle creeping out of it): breaks shorter than BREAK_M of the vehicle's travel
+    do not drop its unconfirmed points, so the face is mapped as if it never let go. A
+    longer break is a guard that left the face: its unconfirmed points go."""
+    x_wall = 1.0
+    ys = np.arange(0.0, 0.5001, 0.002)
+    steady = ContactMapper(GEOM, MappingConfig())
+    flicker = ContactMapper(GEOM, MappingConfig())
+    a = [_feed_fl(steady, (x_wall, y), 0.0, 1) for y in ys] + [steady.flush()]
+    b = [_feed_fl(flicker, (x_wall, y), 0.0, 1, touching=(k % 6) >= 2)   # 2 ticks off in 6
+         for k, y in enumerate(ys)] + [flicker.flush()]
+    a, b = np.vstack(a), np.vstack(b)
+    assert len(a) == 51
+    assert len(b) >= 49                      # the cells a few off-ticks fall on may be empty
+    np.testing.assert_allclose(b[:, 0], x_wall, atol=1e-9)
+    # a break longer than BREAK_M: the points held before it are dropped
+    gone = ContactMapper(GEOM, MappingConfig())
+    for y in np.arange(0.0, 0.3, 0.002):
+        _feed_fl(gone, (x_wall, y), 0.0, 1)
+    held = sum(len(v) for v in gone._pending.values())
+    assert held > 0
+    for y in np.arange(0.3, 0.3 + ContactMapper.BREAK_M + 0.01, 0.002):
+        _feed_fl(gone, (x_wall, y), 0.0, 1, touching=False)
+    assert not gone._pending
+
+
 def test_contact_mapper_corner_cut_survives_a_transient_face_and_binds_later_points():
     """At a convex corner lambda may swing through a diagonal for a tick with no contact
     (a face with no point of its own): the corner behind is still cut when the next face's

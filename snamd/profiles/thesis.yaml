@@ -21,5 +21,7 @@ mission:
   # terminated" (ch. 4.5; the thesis stopped it by hand): the same loop-closure test as
   # snamd, back within loop_tolerance_m of the first contact after loop_min_travel_m
   loop_closure_enabled: true
+  loop_overlap_m: 0.0                # and ended there (snamd goes on 0.5 m, mapping the
+  #                                    first face, touched before the mapping settled)
 mapping:
   mapper: block                      # Algorithm 4
