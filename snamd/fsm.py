@@ -1077,7 +1077,7 @@ class SnamFsm:
     def _face_fit_spread_m(self) -> float:
         """RMS distance of the face fit's points from its line (inf with no fit)."""
         fit = None if self._face_fit is None else self._face_fit.fit()
-        return math.inf if fit is None else fit[1] * self._face_fit.span / math.sqrt(12.0)
+        return math.inf if fit is None else fit[1] * self._face_fit.span * self.UNIFORM_SD
 
     EDGE_SHORT_M = 0.05
     SLIDE_TO_EDGE_S = 3.0
@@ -1223,6 +1223,7 @@ class SnamFsm:
     ALIGN_SPAN_M = 0.25
     ALIGN_RATE_RAD_S = 0.15
     FIT_ALIGN_SPREAD_M = 0.002     # the face fit squares the body only if this straight
+    UNIFORM_SD = 1.0 / math.sqrt(12.0)   # the standard deviation of points spread evenly, per span
 
     def _start_pivot(self, inp: FsmInput, pos: np.ndarray, events: list[MissionEvent]) -> None:
         """The face ended: pivot clockwise about its edge, where the guard last touched.
