@@ -832,6 +832,7 @@ class SnamFsm:
         else:
             lam_axis = self.lam[1]
             new_cn = contact_normal_from_force(f, th.f_contact_n, lam_axis)
+            wall_ahead = False
             if (new_cn is not None and not self.thesis_turning
                     and inp.t_s - self.t_state < th.contact_settle_s
                     and abs(float(f @ self.lam_b)) <= abs(float(f @ self.cn_b))):
@@ -841,7 +842,6 @@ class SnamFsm:
                 # concave corner, then a give-up, in 2 seeds of 10). While it conforms, a
                 # wall ahead is a push from ahead that outweighs the push from the face
                 new_cn = None
-            wall_ahead = False
         if (not self.thesis_turning and self._past_end and self._face_followed(pos)
                 and new_cn == self.lam and not wall_ahead):
             # the face ended under the leading guard and something is right ahead of it:
@@ -945,7 +945,7 @@ class SnamFsm:
                 # guard's edge, in a frame not yet the face's, was 6 cm beyond it)
                 self._lead_edge_w = self._edge_from_guard(pos, rot, lead, inp.bend_rad, False)
             if trail_touch and self._face_goes_on(
-                    self._guard_centre_w(pos, rot, trail, inp.bend_rad)):
+                    self._guard_centre_w(pos, rot, trail, inp.bend_rad), lead, trail):
                 # the "end" was none: the face goes on under the trailing guard well past
                 # where the leading guard left it (the body turned off the face lifts the
                 # leading guard: generated rooms, 22 deg off a wall, its loss read as the
@@ -1088,7 +1088,7 @@ class SnamFsm:
         gn = inp.guard_normal_body
         return gn is not None and float(gn[guard] @ self.cn_b) < -self._ahead_cos
 
-    def _face_goes_on(self, trail_centre_w: np.ndarray) -> bool:
+    def _face_goes_on(self, trail_centre_w: np.ndarray, lead: int, trail: int) -> bool:
         """Axis normal, past the face's end, the trailing guard touching: has its centre
         gone on along a straight line for a guard spacing plus ``FACE_GOES_ON_M`` since the
         end was read? Then the face did not end there.
@@ -1103,7 +1103,7 @@ class SnamFsm:
             return False
         self._end_path.add(trail_centre_w)
         c = self.geom.guard_centres_body_m()
-        spacing = float((c[self._leading_guard()] - c[self._trailing_guard()]) @ self.lam_b)
+        spacing = float((c[lead] - c[trail]) @ self.lam_b)
         if self._end_path.span < spacing + self.FACE_GOES_ON_M:
             return False
         fit = self._end_path.fit()
