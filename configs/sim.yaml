@@ -9,6 +9,7 @@ daemon:
   connection: udpin://127.0.0.1:14540
   end_action: hold              # hold | land
   takeoff_alt_m: 0.7
+  arm_ready_timeout_s: 30.0     # sim: wait for PX4's arming checks this long, then arm anyway
   state_dir: ""                 # "" -> $STATE_DIRECTORY, else ./missions
   geofence_min_enu_m: [-5.0, -5.0, 0.2]
   geofence_max_enu_m: [5.0, 5.0, 2.0]

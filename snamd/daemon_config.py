@@ -41,6 +41,9 @@ class DaemonConfig:
                               "sent as a yaw-setpoint lead of rate / MC_YAW_P (0: dropped)")
     end_action: str = choice("hold", ("hold", "land"), "what the vehicle does after a mission")
     takeoff_alt_m: float = num(0.7, 0.2, 5.0, "sim mode: take-off height")
+    arm_ready_timeout_s: float = num(30.0, 0.0, 600.0,
+                                     "sim mode: wait this long for PX4's arming checks to "
+                                     "pass, then arm anyway (PX4 answers)")
     hover_calibration_s: float = num(1.0, 0.0, 30.0,
                                      "sim mode: hover still this long and calibrate the arms' "
                                      "neutral angles (0: use vehicle.arm_neutral_deg)")

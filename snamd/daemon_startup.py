@@ -45,9 +45,6 @@ def hold_here_setpoint(link: MavlinkLink) -> Setpoint | None:
     return Setpoint(o.pos_enu_m, wrap_2pi(yaw_from_quat(o.q_wb)))
 
 
-ARM_READY_TIMEOUT_S = 30.0     # PX4 1.15 SIH: "Ready for takeoff!" 36 s after launch
-
-
 async def sim_start(dm: Daemon) -> MissionStart | None:
     """Simulation: arm, take off, hover still (arm calibration), enter OFFBOARD."""
     d = dm.d
@@ -68,7 +65,7 @@ async def sim_start(dm: Daemon) -> MissionStart | None:
     dm.phase = "taking off"
     # PX4 may take tens of seconds to be ready after a cold start: that wait ends on a stop
     # (a polled wait, cancel-safe); the arm command itself is MAVSDK's (see unless_stopped)
-    await dm.unless_stopped(link.wait_ready(ARM_READY_TIMEOUT_S))
+    await dm.unless_stopped(link.wait_ready(d.arm_ready_timeout_s))
     if dm.stop_reason:
         return None
     await link.arm(ready_timeout_s=0.0)

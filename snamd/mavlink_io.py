@@ -51,12 +51,12 @@ What real PX4 (v1.15.2 SITL) showed, and what the link does about it:
   denied arming a few times.
 * ``connect`` is cancellable at once (a SIGTERM while no autopilot answers must not wait
   out the connect timeout).
-* PX4's estimated velocity is too noisy to differentiate into a contact force (on SIH it
-  disagreed with the change of its position by 0.2-0.4 m/s and read false contacts in free
-  air). With ``imu`` (the daemon sets it for ``wrench.residual: accelerometer``) the link
-  also follows HIGHRES_IMU (MAVSDK's ``imu``; PX4 streams it at 50 Hz on an onboard link):
-  its specific force rides on each Odometry while fresh and the wrench estimate reads the
-  contact force from it (snamd/wrench.py). Only then: another 50 Hz stream and its
+* PX4's estimated velocity can be too noisy to differentiate into a contact force (on
+  SIH's GNSS it disagreed with the change of its position by 0.2-0.4 m/s). With ``imu``
+  (the daemon sets it for ``wrench.residual: accelerometer``) the link also follows
+  HIGHRES_IMU (MAVSDK's ``imu``; PX4 streams it at 50 Hz on an onboard link): its specific
+  force rides on each Odometry while fresh and the wrench estimate reads the contact force
+  from it (snamd/wrench.py). Only then: another 50 Hz stream and its
   callbacks are not worth their cost to a daemon that does not read them.
 
 What the ground station is told: :class:`StatusTextSender` sends snamd's mission texts

@@ -10,8 +10,10 @@ machine turns that into the contact normal ``C_n`` (the body side the obstacle i
    the residual is the specific force itself: thrust acts along the body z axis, so the
    body x-y specific force times the mass *is* the external force
    (:func:`specific_force_residual_world_n`). That is the choice for an estimator whose
-   velocity is noisy: on PX4's SIH (GNSS) it disagreed with the change of its position by
-   0.2-0.4 m/s, and differentiated that read false contacts in free air. The default
+   velocity is noisy and whose IMU is quiet (on PX4's SIH neither: its GNSS velocity
+   disagreed with the change of its position by 0.2-0.4 m/s, its accelerometer scatters by
+   up to 1.7 m/s^2 per sample; there, in free air, the velocity residual through a 0.5 s
+   moving average stayed under 0.74 N in 11 of 11 flights, docs/px4-sitl.md). The default
    (``velocity``; the thesis' lab, and what every mission figure in the README was flown
    with: on motion capture PX4's velocity is clean to 1.3 mm/s) is Newton in the world
    frame,

@@ -18,7 +18,13 @@ import time
 import numpy as np
 import pytest
 
-from sim_bridge.px4.flight import fly, free_air_force
+from sim_bridge.px4.flight import (
+    fly,
+    free_air_force,
+    record_sih_truth,
+    sih_truth,
+    truth_during_mission,
+)
 from sim_bridge.px4.hil import (
     G_M_S2,
     PX4_ROTOR_ARM,
@@ -49,12 +55,14 @@ from snamd.mavlink_io import MavlinkLink, Mode
 
 pytestmark = pytest.mark.px4
 
-# SIH's free-air force estimate from PX4's odometry, measured here against f_0 = 1.5 N:
-# unfiltered (the default), 1344 samples of a 27 s Exploration: p50 0.59 N, p99 1.69 N,
-# max 2.34 N, so every mission "touched" something within seconds; through a 25-sample
-# (0.5 s at 50 Hz) moving average (thesis eq 3.4), 1006 samples of a 20 s Exploration:
-# p50 0.18 N, p99 0.50 N, max 0.60 N. The PX4 flights use the moving average.
+# SIH's free-air force estimate from PX4's odometry through a 25-sample (0.5 s at 50 Hz)
+# moving average (thesis eq 3.4), the vehicle truly in the air (launcher.SIH_PARAMS), 25 s
+# of Exploration against f_0 = 1.5 N: p50 0.38-0.40 N, p99 0.63-0.67 N, max 0.67-0.74 N in
+# 11 flights. The PX4 flights use the moving average.
 PX4_FLIGHT_CONFIG = {"filters": {"wrench_filter": "moving_average", "moving_average_n": 25}}
+# SIH's barometric height still wanders: holding 0.7 m by the estimate, the truth was at
+# 0.34-0.85 m in 3 flights, holding 1 m at 0.66-1.17 m in 3. The free-air flight holds 1 m.
+SIH_FREE_AIR_ALT_M = 1.0
 
 
 @pytest.fixture(scope="module")
@@ -89,6 +97,49 @@ def test_the_daemon_reads_the_arm_feed_only_where_there_is_one():
         "source": "none"}
 
 
+class _Console:
+    """A PX4 console stand-in: ``command`` answers with a fixed text."""
+
+    def __init__(self, text: str, rc: int = 0):
+        self.text, self.rc = text, rc
+
+    def command(self, module, *args, timeout_s=20.0):
+        assert (module, args[0]) == ("listener", "vehicle_local_position_groundtruth")
+        return self.rc, self.text
+
+
+def test_sih_truth_is_read_off_px4s_listener_and_kept_to_the_mission(tmp_path):
+    text = ("TOPIC: vehicle_local_position_groundtruth\n    x: -0.37765\n    y: -0.22079\n"
+            "    z: -0.24298\n    delta_z: 0.00000\n    vx: -0.28320\n    vy: -0.07836\n"
+            "    vz: -0.34376\n    z_deriv: -0.34376\n")
+    t = sih_truth(_Console(text))
+    assert t == {"x": -0.37765, "y": -0.22079, "z": -0.24298, "vx": -0.28320,
+                 "vy": -0.07836, "vz": -0.34376}
+    assert sih_truth(_Console("never published")) is None
+    assert sih_truth(_Console(text, rc=1)) is None
+    # heights inside the daemon's "mission started" .. "mission ended" lines only
+    t0 = 1798100670.0
+
+    def stamp(t: float) -> str:
+        return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t)) + f",{t % 1 * 1e3:03.0f}"
+    (tmp_path / "sih_truth.csv").write_text(
+        "wall_s,x_m,y_m,z_m,vx_m_s,vy_m_s,vz_m_s\n"
+        + "".join(f"{t0 + i},0,0,{z},0,0,0\n" for i, z in enumerate((0, -.7, -.65, -.72, 0))))
+    lines = [f"{stamp(t0 + 1.0)} INFO    snamd.daemon: mission started -> /m",
+             f"{stamp(t0 + 3.5)} INFO    snamd.daemon: t=2.50 mission ended: max_time"]
+    got = truth_during_mission(tmp_path, lines)
+    assert got == {"n": 3, "min_height_m": 0.65, "max_height_m": 0.72}
+    assert truth_during_mission(tmp_path, lines[:1]) == {"n": 0}
+
+
+def test_the_arm_ready_timeout_is_a_checked_daemon_setting():
+    from snamd.config import ConfigError
+    from snamd.daemon_config import daemon_config_from_dict
+    assert daemon_config_from_dict({}).daemon.arm_ready_timeout_s == 30.0
+    with pytest.raises(ConfigError, match="daemon.arm_ready_timeout_s"):
+        daemon_config_from_dict({"daemon": {"arm_ready_timeout_s": -1.0}})
+
+
 def test_instance_claims_never_collide():
     a, fd_a = claim_instance()
     try:
@@ -117,26 +168,24 @@ def test_px4_sih_boots_ready_and_tears_down_without_leaks(px4_build):
 def test_snamd_arms_after_readiness_and_flies_free_air_on_sih(px4_build, tmp_path):
     """Cold PX4 start -> snamd connects, waits for PX4's arming verdict, arms at the first
     try, takes off, enters OFFBOARD and flies the empty world (SIH has no walls); the end
-    is Hold; exit 0. Free-air force through the moving average: p50 0.18 / 0.21 N, p99
-    0.50 / 0.71 N, max 0.60 / 0.78 N in the two runs analysed, and a false contact in one
-    run of six (18.5 s into the mission); a CI run read p50 0.69 N: the
-    estimate is not yet honest against PX4's estimator (issue 11, item 4), so the contact
-    itself is not asserted here, only that the force sits well below f_0 most of the time.
-    PX4's accelerometer (``wrench.residual: accelerometer``) is no cleaner on SIH
-    (docs/px4-sitl.md: through the moving average no contact in one 40 s run, a contact
-    0.24 s in during a CI run)."""
-    r = fly(px4_build, tmp_path / "m", max_time_s=25.0, user_config=PX4_FLIGHT_CONFIG)
+    is Hold; exit 0. SIH's ground truth, read on PX4's console during the flight, says the
+    vehicle was in the air all mission (with EKF2's defaults it was not: the "false
+    contacts" of earlier runs were SIH's floor, launcher.SIH_ESTIMATOR_PARAMS), and there
+    snamd's force estimate from PX4's own odometry reads no contact."""
+    r = fly(px4_build, tmp_path / "m", max_time_s=25.0, during=record_sih_truth(),
+            user_config={**PX4_FLIGHT_CONFIG, "daemon": {"takeoff_alt_m": SIH_FREE_AIR_ALT_M}})
     text = "\n".join(r.daemon_lines)
     assert r.rc == 0, text[-2000:]
     assert r.px4_rc == 0
     assert "armed; ground z" in text and "arming refused" not in text
     assert "hold -> offboard" in text and "mission ended" in text, text[-2000:]
+    truth = truth_during_mission(r.out, r.daemon_lines)
     force = free_air_force(r.out / "trajectory.csv")
-    (r.out / "free_air_force.json").write_text(json.dumps(force))
-    assert force["n"] > 200                            # > 4 s of Exploration in free air
-    # below f_0 = 1.5 N most of the time (p50 0.18, 0.21 and 0.69 N in the runs seen: the
-    # PX4 estimator's noise is not yet out of the estimate, issue 11 item 4)
-    assert force["p50_n"] < 1.5
+    (r.out / "free_air_force.json").write_text(json.dumps({"force": force, "truth": truth}))
+    assert truth["n"] > 40 and truth["min_height_m"] > 0.1, truth   # never on SIH's floor
+    assert force["n"] > 1000                           # > 20 s of Exploration in free air
+    assert force["contact_rows"] == 0, force
+    assert force["max_n"] < 1.5, force                 # f_0
     metrics = json.loads((r.out / "metrics.json").read_text())
     assert metrics["end_action"] == "hold", metrics
 

@@ -20,6 +20,7 @@ import csv
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -27,6 +28,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +59,7 @@ def px4_daemon_config(companion_url: str, *, max_time_s: float,
     d.setdefault("odom_timeout_s", ODOM_TIMEOUT_S)
     d.setdefault("loop_stall_s", LOOP_STALL_S)
     d.setdefault("local_position_timeout_s", 120.0)    # EKF2 aligns ~35 s after boot
+    d.setdefault("arm_ready_timeout_s", 120.0)         # SIH: 2-50 s more to its checks
     d.update({"mode": "sim", "connection": companion_url, "time_scale": 1.0})
     data["daemon"] = d
     data["arms"] = ({"source": "none"} if arm_feed is None else
@@ -185,6 +188,61 @@ def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.
                         None if sim is None else sim.stats.sim_s,
                         None if sim is None else sim.stats.wall_s,
                         hook_error[0] if hook_error else None)
+
+
+SIH_TRUTH_TOPIC = "vehicle_local_position_groundtruth"
+_TRUTH_FIELD = re.compile(r"^\s*(x|y|z|vx|vy|vz): (-?[0-9.]+|nan)$", re.M)
+
+
+def sih_truth(px4: Px4Sitl) -> dict[str, float] | None:
+    """SIH's ground truth now (local NED, m and m/s; ``z`` 0 on the floor, negative above
+    it) read on PX4's console, or None when PX4 does not answer with it."""
+    with contextlib.suppress(subprocess.TimeoutExpired, OSError):
+        rc, text = px4.command("listener", SIH_TRUTH_TOPIC, "-n", "1", timeout_s=5.0)
+        fields = {k: float(v) for k, v in _TRUTH_FIELD.findall(text)}
+        if rc == 0 and len(fields) == 6:
+            return fields
+    return None
+
+
+def record_sih_truth(every_s: float = 0.25) -> Callable[[FlightHandle], None]:
+    """A ``fly(during=...)`` hook: SIH's ground truth every ``every_s`` while the daemon
+    runs, to ``sih_truth.csv`` (``wall_s`` on the clock of the daemon's log lines)."""
+    def hook(h: FlightHandle) -> None:
+        with open(h.out / "sih_truth.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["wall_s", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s"])
+            while h.daemon.poll() is None:
+                t = time.time()
+                s = sih_truth(h.px4)
+                if s is not None:
+                    w.writerow([f"{t:.3f}"] + [f"{s[k]:.4f}" for k in
+                                               ("x", "y", "z", "vx", "vy", "vz")])
+                    f.flush()
+                time.sleep(max(0.0, every_s - (time.time() - t)))
+    return hook
+
+
+def _line_wall_s(line: str) -> float | None:
+    """The wall-clock time of a daemon log line (``2026-12-24 08:24:36,851 ...``)."""
+    with contextlib.suppress(ValueError):
+        return datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+    return None
+
+
+def truth_during_mission(out: Path, daemon_lines: list[str]) -> dict[str, float]:
+    """SIH's true height above its floor (m) from ``sih_truth.csv`` between the daemon's
+    "mission started" and "mission ended" lines: n, min, max (n 0 without either)."""
+    t0 = next((_line_wall_s(x) for x in daemon_lines if "mission started" in x), None)
+    t1 = next((_line_wall_s(x) for x in daemon_lines if "mission ended" in x), None)
+    heights = []
+    if t0 is not None and t1 is not None and (out / "sih_truth.csv").is_file():
+        with open(out / "sih_truth.csv", newline="") as f:
+            heights = [-float(r["z_m"]) for r in csv.DictReader(f)
+                       if t0 <= float(r["wall_s"]) <= t1]
+    if not heights:
+        return {"n": 0}
+    return {"n": len(heights), "min_height_m": min(heights), "max_height_m": max(heights)}
 
 
 def free_air_force(trajectory_csv: Path, *,

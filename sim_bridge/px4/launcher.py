@@ -52,6 +52,27 @@ COMPANION_PARAMS: dict[str, float | int] = {
     "COM_OBL_RC_ACT": 5,       # ... -> Hold (0, the default, is Position mode: with no RC
 }                              # input PX4 then descends and disarms on landing)
 
+# SIH's estimator told what SIH's sensors are (PX4 v1.15 simulator_sih, sensor_baro_sim,
+# sensor_gps_sim): with EKF2's defaults (GNSS height, the barometer trusted to 3.5 m, the
+# IMU to 0.35 m/s^2 and 0.015 rad/s) the height estimate wandered by 0.5-2.9 m here: in 5
+# of 5 cold starts SIH's ground truth still sat on the floor 19 s after arming (PX4 had
+# called the take-off done after 5 s), and taking off to 1.5 m it came down to the floor
+# mid-mission in 1 of 3. The mission was flown along the floor: every "false contact in
+# free air" examined was the floor's friction (SIH zeroes a grounded vehicle's velocity). SIH's
+# barometer is its truth plus 1 Pa of white noise (0.08 m, no drift), its GNSS height 0.5 m
+# of white noise, its accelerometer 0.5 / 1.7 / 1.4 m/s^2 and gyro 0.14 / 0.07 / 0.03 rad/s
+# per sample; so the barometer is the height reference, GNSS height is off, and the IMU
+# noise is EKF2's largest allowed. Measured so: the height on the ground still to +-0.1 m,
+# the take-off real within 5 s (docs/px4-sitl.md).
+SIH_ESTIMATOR_PARAMS: dict[str, float | int] = {
+    "EKF2_HGT_REF": 0,         # barometric height reference
+    "EKF2_BARO_NOISE": 0.1,    # m
+    "EKF2_GPS_CTRL": 5,        # GNSS horizontal position + velocity, not its height
+    "EKF2_ACC_NOISE": 1.0,     # m/s^2 (EKF2's maximum)
+    "EKF2_GYR_NOISE": 0.1,     # rad/s (EKF2's maximum)
+}
+SIH_PARAMS: dict[str, float | int] = {**COMPANION_PARAMS, **SIH_ESTIMATOR_PARAMS}
+
 
 def is_build(path: Path) -> bool:
     return (path / "bin" / "px4").is_file() and (path / "etc").is_dir()
@@ -129,7 +150,7 @@ class Px4Sitl:
     airframe: int = 10040
     simulator: str | None = "sihsim"
     model: str | None = "sihsim_quadx"
-    params: Mapping[str, float | int] = field(default_factory=lambda: dict(COMPANION_PARAMS))
+    params: Mapping[str, float | int] = field(default_factory=lambda: dict(SIH_PARAMS))
     workdir: Path | None = None          # default: a fresh temporary folder, removed on stop
     keep_workdir: bool = False
     env: Mapping[str, str] = field(default_factory=dict)
