@@ -2,7 +2,7 @@
 
 The build is ``$SNAMD_PX4`` or ``~/.cache/snamd/px4/build/px4_sitl_default`` (made by
 ``sim_bridge/px4/build_px4.sh``); without one every test here skips with one line saying
-so. PX4 SIH boots in about 36 s to "Ready for takeoff!" on this machine: a flight test
+so. PX4 SIH boots in about 54 s to "Ready for takeoff!" on this machine: a flight test
 takes 1-2 minutes of wall time. One PX4 at a time, each on an instance number of its own.
 """
 
