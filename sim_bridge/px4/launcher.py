@@ -54,7 +54,7 @@ COMPANION_PARAMS: dict[str, float | int] = {
 
 # SIH's estimator told what SIH's sensors are (PX4 v1.15 simulator_sih, sensor_baro_sim,
 # sensor_gps_sim): with EKF2's defaults (GNSS height, the barometer trusted to 3.5 m, the
-# IMU to 0.35 m/s^2 and 0.015 rad/s) the height estimate wandered by 0.5-2.9 m here: in 5
+# IMU to 0.35 m/s^2 and 0.015 rad/s) the height estimate wandered by 0.5-2.6 m here: in 5
 # of 5 cold starts SIH's ground truth still sat on the floor 19 s after arming (PX4 had
 # called the take-off done after 5 s), and taking off to 1.5 m it came down to the floor
 # mid-mission in 1 of 3. The mission was flown along the floor: every "false contact in
