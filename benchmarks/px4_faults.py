@@ -46,12 +46,13 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
-from faults.scenarios import FaultOutcome, first_time, line_time, outcome_table  # noqa: E402
+from faults.scenarios import FaultOutcome, outcome_table  # noqa: E402
 
 from sim_bridge.autopilot_px4like.modes import (  # noqa: E402
     decode_px4_custom_mode,
     px4_mode_name,
 )
+from sim_bridge.log_times import first_time, line_time  # noqa: E402
 from sim_bridge.px4.flight import FlightHandle, fly  # noqa: E402
 from sim_bridge.px4.launcher import COMPANION_PARAMS, Px4Sitl, find_build, why_no_build  # noqa: E402
 

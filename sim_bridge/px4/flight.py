@@ -28,7 +28,6 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +36,7 @@ import yaml
 
 from snamd.types import State
 
+from ..log_times import first_time
 from ..worlds import load_world
 from .hil import HilRun
 from .launcher import READY_FOR_TAKEOFF, STARTUP_DONE, Px4Sitl
@@ -191,7 +191,8 @@ def fly(build: Path, out: Path, *, backend: str = "sih", max_time_s: float = 30.
 
 
 SIH_TRUTH_TOPIC = "vehicle_local_position_groundtruth"
-_TRUTH_FIELD = re.compile(r"^\s*(x|y|z|vx|vy|vz): (-?[0-9.]+|nan)$", re.M)
+_TRUTH_KEYS = ("x", "y", "z", "vx", "vy", "vz")       # m, m/s (local NED)
+_TRUTH_FIELD = re.compile(rf"^\s*({'|'.join(_TRUTH_KEYS)}): (-?[0-9.]+|nan)$", re.M)
 
 
 def sih_truth(px4: Px4Sitl) -> dict[str, float] | None:
@@ -200,7 +201,7 @@ def sih_truth(px4: Px4Sitl) -> dict[str, float] | None:
     with contextlib.suppress(subprocess.TimeoutExpired, OSError):
         rc, text = px4.command("listener", SIH_TRUTH_TOPIC, "-n", "1", timeout_s=5.0)
         fields = {k: float(v) for k, v in _TRUTH_FIELD.findall(text)}
-        if rc == 0 and len(fields) == 6:
+        if rc == 0 and len(fields) == len(_TRUTH_KEYS):
             return fields
     return None
 
@@ -216,25 +217,17 @@ def record_sih_truth(every_s: float = 0.25) -> Callable[[FlightHandle], None]:
                 t = time.time()
                 s = sih_truth(h.px4)
                 if s is not None:
-                    w.writerow([f"{t:.3f}"] + [f"{s[k]:.4f}" for k in
-                                               ("x", "y", "z", "vx", "vy", "vz")])
+                    w.writerow([f"{t:.3f}"] + [f"{s[k]:.4f}" for k in _TRUTH_KEYS])
                     f.flush()
                 time.sleep(max(0.0, every_s - (time.time() - t)))
     return hook
 
 
-def _line_wall_s(line: str) -> float | None:
-    """The wall-clock time of a daemon log line (``2026-12-24 08:24:36,851 ...``)."""
-    with contextlib.suppress(ValueError):
-        return datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
-    return None
-
-
 def truth_during_mission(out: Path, daemon_lines: list[str]) -> dict[str, float]:
     """SIH's true height above its floor (m) from ``sih_truth.csv`` between the daemon's
     "mission started" and "mission ended" lines: n, min, max (n 0 without either)."""
-    t0 = next((_line_wall_s(x) for x in daemon_lines if "mission started" in x), None)
-    t1 = next((_line_wall_s(x) for x in daemon_lines if "mission ended" in x), None)
+    t0 = first_time(daemon_lines, "mission started")
+    t1 = first_time(daemon_lines, "mission ended")
     heights = []
     if t0 is not None and t1 is not None and (out / "sih_truth.csv").is_file():
         with open(out / "sih_truth.csv", newline="") as f:

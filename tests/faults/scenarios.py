@@ -19,7 +19,6 @@ Nothing here asserts: a scenario returns a :class:`FaultOutcome` and the callers
 from __future__ import annotations
 
 import contextlib
-import datetime as _dt
 import json
 import os
 import re
@@ -41,6 +40,7 @@ if str(_TESTS) not in sys.path:            # the benchmark imports this module d
 from test_e2e_daemon import _metrics, _wait_line, _wait_mission_time  # noqa: E402
 
 from sim_bridge.demo import DemoRun  # noqa: E402
+from sim_bridge.log_times import first_time, line_time  # noqa: E402
 from snamd.map_writer import read_ply_points  # noqa: E402
 
 SPEED = 3.0
@@ -51,7 +51,6 @@ WORLD = "box"
 # the drone's own defaults (daemon_config.DaemonConfig) to measure the latencies a drone
 # would see.
 TIMEOUTS: dict[str, float] = {}
-_STAMP = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ")
 
 
 # --------------------------------------------------------------------------- results
@@ -103,25 +102,6 @@ class FaultOutcome:
 
 
 # --------------------------------------------------------------------------- log helpers
-
-
-def line_time(line: str) -> float | None:
-    """POSIX time of a log line's ``YYYY-mm-dd HH:MM:SS,mmm`` prefix (local time)."""
-    m = _STAMP.match(line)
-    if not m:
-        return None
-    return _dt.datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
-
-
-def first_time(lines: list[str], pattern: str, after: float | None = None) -> float | None:
-    """Time of the first timestamped line matching ``pattern`` (at or after ``after``)."""
-    rx = re.compile(pattern)
-    for line in lines:
-        if rx.search(line):
-            t = line_time(line)
-            if t is not None and (after is None or t >= after - 0.0015):
-                return t
-    return None
 
 
 def autopilot_lines(run: DemoRun) -> list[str]:
