@@ -181,8 +181,10 @@ class _ModelInfo:
     obstacle_of_geom: dict[str, int]
 
 
-def build_model_xml(world: World, vehicle: VehicleConfig, cfg: PhysicsConfig) -> _ModelInfo:
-    """MJCF for the vehicle in this world (exposed for inspection and tests)."""
+def body_mass_yaw_inertia(vehicle: VehicleConfig, cfg: PhysicsConfig) -> tuple[float, float]:
+    """The central body's mass and yaw inertia about the centre of gravity: the vehicle's
+    less what the arms carry (their mass at the guard centres, ``physics.arm_mass_kg``).
+    ValueError naming the key when the arms would leave too little."""
     n_arms = len(vehicle.arm_azimuth_deg)
     m_arm = cfg.arm_mass_kg
     m_body = vehicle.mass_kg - n_arms * m_arm
@@ -196,13 +198,26 @@ def build_model_xml(world: World, vehicle: VehicleConfig, cfg: PhysicsConfig) ->
         raise ValueError(f"vehicle.yaw_inertia_kg_m2: {vehicle.yaw_inertia_kg_m2:g} is less "
                          f"than the arms alone carry ({i_arms:g} kg m^2 with "
                          f"physics.arm_mass_kg {m_arm:g})")
-    z = cfg.body_z_m
-    h2 = cfg.obstacle_height_m / 2
+    return float(m_body), float(i_body)
+
+
+def contact_defaults_xml(cfg: PhysicsConfig) -> str:
+    """MJCF defaults: frictionless guard/obstacle contacts (friction is applied by hand,
+    see the module's docs), obstacles colliding only with vehicle geoms."""
     solref = _vec(cfg.contact_timeconst_s, cfg.contact_dampratio)
     solimp = _vec(cfg.contact_solimp_d0, cfg.contact_solimp_d1, cfg.contact_solimp_width_m)
-    lim = math.radians(vehicle.arm_range_deg)
-    R, L = vehicle.guard_radius_m, vehicle.arm_lever_m
+    return f"""<geom condim="1" solref="{solref}" solimp="{solimp}" margin="0" gap="0"/>
+    <default class="obstacle"><geom contype="1" conaffinity="0"/></default>
+    <default class="vehicle"><geom contype="0" conaffinity="1"/></default>"""
 
+
+def obstacle_geoms_xml(world: World, z_m: float, half_height_m: float
+                       ) -> tuple[list[str], list[str], dict[str, int]]:
+    """The world's obstacles as MJCF: (mesh assets, geoms of class "obstacle", obstacle
+    index per geom name), each solid centred at height ``z_m`` and ``2 half_height_m``
+    tall (the planar model here and the 6-DoF one of sim_bridge/px4/mujoco_body.py)."""
+    h2 = half_height_m
+    z = z_m
     assets: list[str] = []
     obs: list[str] = []
     obstacle_of_geom: dict[str, int] = {}
@@ -245,6 +260,16 @@ def build_model_xml(world: World, vehicle: VehicleConfig, cfg: PhysicsConfig) ->
         else:  # pragma: no cover
             raise TypeError(f"unknown obstacle {ob!r}")
 
+    return assets, obs, obstacle_of_geom
+
+
+def arm_bodies_xml(vehicle: VehicleConfig, cfg: PhysicsConfig) -> str:
+    """The arms as MJCF bodies of the vehicle's body (FLU): each on a vertical hinge with
+    its spring, damping and stops, its mass at the guard centre, the guard a cylinder of
+    class "vehicle" and the arm a capsule (the planar model and the 6-DoF one)."""
+    lim = math.radians(vehicle.arm_range_deg)
+    R, L = vehicle.guard_radius_m, vehicle.arm_lever_m
+    m_arm = cfg.arm_mass_kg
     arms: list[str] = []
     for i, az_deg in enumerate(vehicle.arm_azimuth_deg):
         az = math.radians(az_deg)
@@ -266,6 +291,18 @@ def build_model_xml(world: World, vehicle: VehicleConfig, cfg: PhysicsConfig) ->
               size="{_vec(R, cfg.guard_height_m / 2)}" pos="{_vec(L, 0, 0)}"/>
         {cap}
       </body>""")
+    return "".join(arms)
+
+
+def build_model_xml(world: World, vehicle: VehicleConfig, cfg: PhysicsConfig) -> _ModelInfo:
+    """MJCF for the vehicle in this world (exposed for inspection and tests)."""
+    m_body, i_body = body_mass_yaw_inertia(vehicle, cfg)
+    z = cfg.body_z_m
+    h2 = cfg.obstacle_height_m / 2
+
+    assets, obs, obstacle_of_geom = obstacle_geoms_xml(world, z, h2)
+
+    arms = arm_bodies_xml(vehicle, cfg)
     i_xy = max(i_body, 1e-6)
     xml = f"""<mujoco model="xplorer_planar">
   <compiler angle="radian" autolimits="true"/>
@@ -273,9 +310,7 @@ def build_model_xml(world: World, vehicle: VehicleConfig, cfg: PhysicsConfig) ->
     <flag gravity="disable" multiccd="disable" nativeccd="disable"/>
   </option>
   <default>
-    <geom condim="1" solref="{solref}" solimp="{solimp}" margin="0" gap="0"/>
-    <default class="obstacle"><geom contype="1" conaffinity="0"/></default>
-    <default class="vehicle"><geom contype="0" conaffinity="1"/></default>
+    {contact_defaults_xml(cfg)}
   </default>
   <asset>
     {"".join(assets)}
@@ -289,12 +324,32 @@ def build_model_xml(world: World, vehicle: VehicleConfig, cfg: PhysicsConfig) ->
       <inertial pos="0 0 0" mass="{_f(m_body)}" diaginertia="{_vec(i_xy, i_xy, i_body)}"/>
       <geom name="body" class="vehicle" type="cylinder"
             size="{_vec(cfg.body_radius_m, cfg.guard_height_m)}"/>
-      {"".join(arms)}
+      {arms}
     </body>
   </worldbody>
 </mujoco>
 """
     return _ModelInfo(xml, obstacle_of_geom)
+
+
+def geom_roles(model: mujoco.MjModel, obstacle_of_geom: dict[str, int]
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Per geom id: the vehicle part it is (arm index, -1 the central body, -2 not the
+    vehicle's) and the obstacle it belongs to (index into ``World.obstacles``, -1 none),
+    from the names :func:`arm_bodies_xml` and :func:`obstacle_geoms_xml` give."""
+    part = np.full(model.ngeom, -2, dtype=int)
+    obstacle = np.full(model.ngeom, -1, dtype=int)
+    for g in range(model.ngeom):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+        if name == "body":
+            part[g] = -1
+        elif name.startswith("guard"):
+            part[g] = int(name[len("guard"):])
+        elif name.startswith("armcap"):
+            part[g] = int(name[len("armcap"):])
+        elif name in obstacle_of_geom:
+            obstacle[g] = obstacle_of_geom[name]
+    return part, obstacle
 
 
 # --------------------------------------------------------------------------- simulator
@@ -318,19 +373,7 @@ class XplorerSim:
         self.mass_kg = float(vehicle.mass_kg)
         self._mu = float(cfg.wall_friction)
         self._nv = m.nv
-        # geom id -> vehicle part (arm index, -1 body) / obstacle index; -2 = neither
-        self._part_of_geom = np.full(m.ngeom, -2, dtype=int)
-        self._obstacle_of_geom = np.full(m.ngeom, -1, dtype=int)
-        for g in range(m.ngeom):
-            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
-            if name == "body":
-                self._part_of_geom[g] = -1
-            elif name.startswith("guard"):
-                self._part_of_geom[g] = int(name[len("guard"):])
-            elif name.startswith("armcap"):
-                self._part_of_geom[g] = int(name[len("armcap"):])
-            elif name in info.obstacle_of_geom:
-                self._obstacle_of_geom[g] = info.obstacle_of_geom[name]
+        self._part_of_geom, self._obstacle_of_geom = geom_roles(m, info.obstacle_of_geom)
         self._is_vehicle_list = (self._part_of_geom > -2).tolist()
         self._part_list = self._part_of_geom.tolist()
         self._obstacle_list = self._obstacle_of_geom.tolist()
@@ -357,7 +400,15 @@ class XplorerSim:
         self._total = (0.0, 0.0)
 
     def step(self, force_world_n, torque_z_nm: float) -> None:
-        """One physics step with a planar force at the CG and a yaw torque on the body."""
+        """One physics step with a planar force at the CG and a yaw torque on the body.
+
+        The force stands for the horizontal part of the tilted thrust. Applied at the CG
+        it drags the arms' masses through their hinges, so they bend with every
+        acceleration (0.5 deg per m/s^2 for XPLORER); a quadrotor's rotors sit on its
+        arms, and its arms feel only the external force's share (the 6-DoF model,
+        sim_bridge/px4/mujoco_body.py). Spreading the force by mass here, with the core
+        taking the share out through the odometry residual, cost the world suite 21 of
+        244 successes (first contacts read with the wrong normal): kept as it is."""
         d = self.data
         q = d.qfrc_applied
         q[:] = self._qfrc_friction

@@ -16,7 +16,10 @@ from snamd.config import build_dataclass, choice, num
 
 @dataclass(frozen=True)
 class PhysicsConfig:
-    """The planar MuJoCo model of XPLORER (see sim_bridge/physics.py)."""
+    """XPLORER's MuJoCo models: the planar lock-step one (sim_bridge/physics.py) and the
+    6-DoF one PX4 flies over HIL (sim_bridge/px4/mujoco_body.py), which takes its step,
+    arms, guards, obstacle geoms and contact from here (its obstacles stand on its floor,
+    ``obstacle_height_m`` tall; ``body_z_m`` is the planar model's alone)."""
 
     dt_s: float = num(0.002, 0.0005, 0.005, "physics step")
     integrator: str = choice("implicitfast", ("implicitfast", "implicit", "euler", "rk4"))

@@ -66,6 +66,10 @@ class VehicleConfig:
     arm_range_deg: float = num(30.0, 1.0, 90.0, "mechanical stop, +-")
     arm_neutral_deg: tuple[float, ...] = seq((0.0, 0.0, 0.0, 0.0), -30.0, 30.0, 4,
                                              "calibrated rest angle of each arm")
+    # an arm's own mass bends it: across the arm, the body's specific force loads the
+    # guard's mass (snamd/wrench.py, arm_inertial_moment_nm); 0 ignores it
+    arm_guard_mass_kg: float = num(0.08, 0.0, 2.0, "motor, propeller and guard per arm, "
+                                   "lumped at the guard centre")
     bbox_half_m: float = num(0.21, 0.01, 2.0, "CG to bounding-box edge (BlockMapper)")
     has_arm_sensors: bool = True
 

@@ -57,6 +57,7 @@ from .mission_log import import_plotting
 from .recorder import FlightRecorder
 from .sdnotify import LoopWatchdog, SdNotifier
 from .types import ArmAngles, MissionEvent
+from .wrench import follows_imu
 
 log = logging.getLogger("snamd.daemon")
 
@@ -94,7 +95,7 @@ class Daemon:
         self.link = link or MavlinkLink(
             self.d.connection, rate_hz=self.d.telemetry_rate_hz, clock=clock,
             mc_yaw_p=self.d.px4_mc_yaw_p,
-            imu=fc.snam.wrench.residual == "accelerometer")
+            imu=follows_imu(fc.snam))
         self.arm_source = arm_source
         self.stop_reason: str | None = None
         self._stop_event: asyncio.Event | None = None   # set with stop_reason (made in run())

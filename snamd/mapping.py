@@ -90,6 +90,7 @@ def _slot_mean(slot_sums: dict[tuple, list], q: _Pt) -> np.ndarray:
     return acc[0] / acc[1] if acc is not None and acc[1] else q.p
 
 
+CORNER_ON_LINE_M = 0.01       # a corner cut before lies on a face's line (see flush)
 OFF_LINE_M = 0.006
 OFF_LINE_MEAN_M = 0.003
 STRAIGHT_MIN_POINTS = 10
@@ -163,6 +164,7 @@ class ContactMapper:
         self._prev: tuple[tuple[np.ndarray, np.ndarray], np.ndarray, list] | None = None
         self._acc: dict[tuple, list] = {}
         self._slots: set[tuple] = set()
+        self._corners: list[np.ndarray] = []      # every corner cut so far (world x, y)
 
     def contact_points_body(self, f_body_n: np.ndarray, guard_f_body_n: np.ndarray | None,
                             bend_rad: np.ndarray | None,
@@ -335,6 +337,7 @@ class ContactMapper:
         if e is None:
             out += old_tail
             return
+        self._corners.append(e)
         s_e_old = float(e @ old_lam)
         beyond = [float(q.p[:2] @ old_lam) > s_e_old + self.EDGE_MARGIN_M for q in old_tail]
         out += [q for q, b in zip(old_tail, beyond, strict=True) if not b]
@@ -351,12 +354,34 @@ class ContactMapper:
         for p in self._face_pts:
             self._line.add(p)
 
+    def _bound_by_known_corners(self) -> None:
+        """A mission that ends on a face mapped before (a loop closed a little past its
+        start) leaves the face's tail with no next face to cut it at, and a guard rolling
+        round the corner ahead puts its last points beyond it (on box under PX4, one 14 mm
+        past: 1.4 % of the box's short side). That corner was cut before, on this face's
+        line: the tail ends there too. A corner less than ``LINE_M`` into the face is the
+        one it began at, and bounds nothing ahead."""
+        line = self._face_line()
+        if line is None or not self._held or self._lam_w is None:
+            return
+        for e in self._corners:
+            if _off_line_m(e[None, :], line)[0] > CORNER_ON_LINE_M:
+                continue
+            s_e = float(e @ self._lam_w)
+            if s_e < self._line.smin + self.LINE_M:
+                continue
+            beyond = [sp > s_e + self.EDGE_MARGIN_M for sp in self._held_s]
+            self._discard([q for q, b in zip(self._held, beyond, strict=True) if b])
+            self._held = [q for q, b in zip(self._held, beyond, strict=True) if not b]
+            self._held_s = [sp for sp, b in zip(self._held_s, beyond, strict=True) if not b]
+
     def flush(self) -> np.ndarray:
         """Release every held point (end of the mission)."""
         out: list = []
         pending = [p for lst in self._pending.values() for _, p in lst]
         self._pending, self._off_xy = {}, {}
         self._add_to_face(pending, out)
+        self._bound_by_known_corners()
         if self._prev is not None:
             out += self._prev[2]
             self._prev = None

@@ -53,11 +53,13 @@ What real PX4 (v1.15.2 SITL) showed, and what the link does about it:
   out the connect timeout).
 * PX4's estimated velocity can be too noisy to differentiate into a contact force (on
   SIH's GNSS it disagreed with the change of its position by 0.2-0.4 m/s). With ``imu``
-  (the daemon sets it for ``wrench.residual: accelerometer``) the link also follows
-  HIGHRES_IMU (MAVSDK's ``imu``; PX4 streams it at 50 Hz on an onboard link): its specific
-  force rides on each Odometry while fresh and the wrench estimate reads the contact force
-  from it (snamd/wrench.py). Only then: another 50 Hz stream and its
-  callbacks are not worth their cost to a daemon that does not read them.
+  (the daemon sets it when the core reads it, :func:`snamd.wrench.follows_imu`: for
+  ``wrench.residual: accelerometer``, and to take each arm's own mass out of its spring)
+  the link also follows HIGHRES_IMU (MAVSDK's ``imu``; PX4 streams it at 50 Hz on an
+  onboard link): its specific force rides on each Odometry while fresh (snamd/wrench.py).
+  Only then: another 50 Hz stream and its callbacks are not worth their cost to a daemon
+  that does not read them. An autopilot that refuses the stream (the project's own) is
+  logged once at info level.
 
 What the ground station is told: :class:`StatusTextSender` sends snamd's mission texts
 (:mod:`snamd.ground_texts`) as STATUSTEXT through MAVSDK's ServerUtility plugin, from
@@ -262,7 +264,7 @@ class MavlinkLink:
                  clock: Callable[[], float] = time.monotonic, mc_yaw_p: float = 2.8,
                  imu: bool = False):
         self.url = url
-        self.imu = imu           # follow HIGHRES_IMU (wrench.residual: accelerometer)
+        self.imu = imu           # follow HIGHRES_IMU (snamd.wrench.follows_imu)
         self.mc_yaw_p = mc_yaw_p
         self.rate_hz = rate_hz
         self.clock = clock
@@ -342,7 +344,12 @@ class MavlinkLink:
             try:
                 await getattr(t, name)(self.rate_hz)
             except Exception as e:  # PX4 may refuse a rate; the default rate may still do
-                log.warning("telemetry: %s(%g) refused: %s", name, self.rate_hz, e)
+                if name == "set_rate_imu":      # an autopilot without HIGHRES_IMU: the
+                    # odometry then carries no specific force (snamd/wrench.py says what
+                    # the core does without it)
+                    log.info("telemetry: no accelerometer stream (%s)", e)
+                else:
+                    log.warning("telemetry: %s(%g) refused: %s", name, self.rate_hz, e)
         self._loop = asyncio.get_running_loop()
         plugin = t._plugin
         subs = [("subscribe_position_velocity_ned", self._on_posvel),

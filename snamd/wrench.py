@@ -39,6 +39,9 @@ machine turns that into the contact normal ``C_n`` (the body side the obstacle i
    The measurement is then ``F_i = (k theta_i / L) / (t_i . d) d`` plus sliding friction (see
    :func:`arm_spring_forces`), trusted along ``d`` (``arm_sigma_n``) and only loosely across
    it (``arm_perp_sigma_n``), so the odometry residual keeps oblique contacts honest.
+   Each spring also holds its guard's own mass against the body's specific force (a
+   tilted, pushing vehicle's arms bend with no contact), which is taken out of its moment
+   first when the odometry carries the accelerometer (:func:`arm_inertial_moment_nm`).
 
 3. **Fusion**: a Kalman filter (filterpy) on the world-frame force (a random walk whose rate
    is ``process_sigma_n_s``; the world frame because a wall's force does not turn when the
@@ -77,6 +80,7 @@ class ArmForces:
     bend_rad: np.ndarray          # (n,) bend minus neutral, NaN for a missing arm
     in_contact: np.ndarray        # (n,) bool
     n_ok: int                     # arms with a valid sample
+    contact_moment_nm: np.ndarray  # (n,) the spring's moment less the arm's own mass's
 
 
 def arm_bends_rad(geom: VehicleGeometry, arms: ArmAngles | None, t_s: float,
@@ -92,14 +96,39 @@ def arm_bends_rad(geom: VehicleGeometry, arms: ArmAngles | None, t_s: float,
     return out
 
 
+def arm_inertial_moment_nm(geom: VehicleGeometry, guard_mass_kg: float,
+                           f_ext_body_n: np.ndarray, mass_kg: float,
+                           bend_rad: np.ndarray) -> np.ndarray:
+    """The moment about each hinge of the arm's own mass, which is not contact (NaN where
+    ``bend_rad`` is).
+
+    In the body frame the guard's mass ``m`` feels ``-m f_sp`` (``f_sp``: the body's
+    specific force, gravity less the acceleration), whose moment about the hinge is
+    ``-m L t . f_sp``; the spring holds it as it holds a contact. A quadrotor's thrust
+    acts along its body z, so across the body ``f_sp`` is the external force over the
+    vehicle's mass: pressed on a wall with 1.25 N, XPLORER tilts 6 deg to hold it and
+    each arm bends 0.4 deg (0.06 N at its guard) with no contact of its own, and on PX4's
+    6-DoF flights a rear guard's noise on top read as contact (docs/px4-sitl.md). The
+    force comes from the accelerometer (:meth:`WrenchEstimator._f_ext_for_arms_body`);
+    the daemon follows PX4's HIGHRES_IMU for it whenever the arms are read."""
+    if guard_mass_kg <= 0.0:
+        return np.where(np.isfinite(bend_rad), 0.0, np.nan)
+    t = geom.arm_tangents_body(bend_rad)
+    f_sp = np.asarray(f_ext_body_n, float)[:2] / mass_kg
+    return np.where(np.isfinite(bend_rad), -guard_mass_kg * geom.lever_m * (t @ f_sp), np.nan)
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> float:
     return float(a[0] * b[1] - a[1] * b[0])
 
 
 def arm_spring_forces(geom: VehicleGeometry, bend_rad: np.ndarray, cfg: WrenchConfig,
                       vel_body_m_s: np.ndarray | None = None,
-                      yaw_rate_rad_s: float = 0.0) -> ArmForces:
-    """Contact force on each guard from its spring bend (see module doc, item 2).
+                      yaw_rate_rad_s: float = 0.0,
+                      inertial_moment_nm: np.ndarray | None = None) -> ArmForces:
+    """Contact force on each guard from its spring bend (see module doc, item 2), less
+    ``inertial_moment_nm``, what the arm's own mass holds it at
+    (:func:`arm_inertial_moment_nm`).
 
     Sliding adds Coulomb friction ``-mu N s`` at the rim point ``p = c - r_g d`` (``s``:
     the rim point's sliding direction across ``d``), whose moment about the hinge is not
@@ -119,11 +148,13 @@ def arm_spring_forces(geom: VehicleGeometry, bend_rad: np.ndarray, cfg: WrenchCo
     mu = cfg.contact_friction
     v = np.zeros(2) if vel_body_m_s is None else np.asarray(vel_body_m_s, float)
     cov = np.zeros((2, 2))
+    moment = geom.stiffness_nm_rad * b0
+    if inertial_moment_nm is not None:
+        moment = moment - np.nan_to_num(inertial_moment_nm)
     for i in range(n):
-        th = bend_rad[i]
-        if not ok[i] or abs(th) < deadband:
+        if not ok[i] or abs(moment[i]) < deadband * geom.stiffness_nm_rad:
             continue
-        z = geom.stiffness_nm_rad * th / geom.lever_m      # t . F  [N]
+        z = moment[i] / geom.lever_m                        # t . F  [N]
         t = tangents[i]
         # the normal: the body axis pushing this guard inward (obstacle on the guard's
         # side) whose tangential projection has the bend's sign; most sensitive one wins
@@ -147,7 +178,7 @@ def arm_spring_forces(geom: VehicleGeometry, bend_rad: np.ndarray, cfg: WrenchCo
         denom = _cross(p - geom.hinge_body_m[i], direction)
         if abs(denom) < 0.2 * geom.lever_m:
             continue
-        normal = geom.stiffness_nm_rad * th / denom
+        normal = moment[i] / denom
         if normal <= 0.0:
             continue
         guard_f[i] = normal * direction
@@ -157,7 +188,7 @@ def arm_spring_forces(geom: VehicleGeometry, bend_rad: np.ndarray, cfg: WrenchCo
         sig_along = cfg.arm_sigma_n * geom.lever_m / abs(denom)
         cov += sig_along**2 * np.outer(d, d) + cfg.arm_perp_sigma_n**2 * np.outer(perp, perp)
     return ArmForces(guard_f.sum(axis=0), cov, guard_f, normals, bend_rad, in_contact,
-                     int(ok.sum()))
+                     int(ok.sum()), moment)
 
 
 def specific_force_residual_world_n(mass_kg: float, q_wb,
@@ -246,6 +277,16 @@ class OdometryResidual:
         return self.m * a[:2] - thrust
 
 
+def follows_imu(cfg) -> bool:
+    """Whether the core asks the autopilot for its accelerometer (a
+    :class:`~snamd.config_schema.SnamConfig`): for the residual (``wrench.residual:
+    accelerometer``), or to take each arm's own mass out of its spring
+    (:func:`arm_inertial_moment_nm`) when the arms are read."""
+    w, v = cfg.wrench, cfg.vehicle
+    arms = v.has_arm_sensors and w.source in ("fused", "arms") and v.arm_guard_mass_kg > 0.0
+    return w.residual == "accelerometer" or arms
+
+
 class WrenchEstimator:
     """Fused external force; `update` once per control tick."""
 
@@ -255,6 +296,8 @@ class WrenchEstimator:
         self.use_arms = vehicle.has_arm_sensors and cfg.source in ("fused", "arms")
         self.use_odom = cfg.source in ("fused", "odometry")
         self.residual = OdometryResidual(vehicle.mass_kg, cfg)
+        self.mass_kg = float(vehicle.mass_kg)
+        self.guard_mass_kg = float(vehicle.arm_guard_mass_kg)
         kf = KalmanFilter(dim_x=2, dim_z=2)
         kf.x = np.zeros(2)
         kf.F = np.eye(2)
@@ -282,8 +325,12 @@ class WrenchEstimator:
         arm_f = None
         if self.use_arms:
             bends = arm_bends_rad(self.geom, arms, t_s, self.cfg.arm_timeout_s)
+            f_arms = self._f_ext_for_arms_body(odom)
+            inertial = None if f_arms is None else arm_inertial_moment_nm(
+                self.geom, self.guard_mass_kg, f_arms, self.mass_kg, bends)
             vel_b = rot.T @ np.asarray(odom.vel_enu_m_s[:2], float)
-            arm_f = arm_spring_forces(self.geom, bends, self.cfg, vel_b, odom.yaw_rate_rad_s)
+            arm_f = arm_spring_forces(self.geom, bends, self.cfg, vel_b, odom.yaw_rate_rad_s,
+                                      inertial)
             self.last_arms = arm_f
             touching = np.flatnonzero(arm_f.in_contact)
             if arm_f.n_ok > 0 and len(touching) == 1 and self.use_odom and not conformed:
@@ -310,6 +357,18 @@ class WrenchEstimator:
             kf.P = np.eye(2)
         return kf.x.copy(), kf.P.copy(), arm_f
 
+    def _f_ext_for_arms_body(self, odom: Odometry) -> np.ndarray | None:
+        """The external force the arms' masses feel (body x-y, N): the accelerometer's
+        specific force times the mass, None when the odometry carries none. Only the
+        accelerometer: it is instantaneous, as the arms' loading is. The odometry residual
+        lags an impact by its low-pass, and the fused estimate holds the arms' own
+        readings: taken out through either, the share misread first contacts in the
+        lock-step simulator (the world suite lost 21 of its 244 successes)."""
+        sf = odom.specific_force_body_m_s2
+        if sf is None or not all(math.isfinite(c) for c in sf[:2]):
+            return None
+        return self.mass_kg * np.array([float(sf[0]), float(sf[1])])
+
     def _moment_update(self, i: int, arm_f: ArmForces, rot: np.ndarray) -> None:
         """KF update with guard i's spring moment ``k theta = (c - h) x F`` (F: world).
 
@@ -321,7 +380,7 @@ class WrenchEstimator:
         h_body = np.array([[-lever[1], lever[0]]])            # moment = h_body @ F_body
         kf1 = self._kf1
         kf1.x, kf1.P = self.kf.x, self.kf.P
-        z = np.array([g.stiffness_nm_rad * float(b[i])])
+        z = np.array([float(arm_f.contact_moment_nm[i])])
         kf1.update(z, R=np.array([[(self.cfg.arm_sigma_n * g.lever_m) ** 2]]),
                    H=h_body @ rot.T)
         self.kf.x, self.kf.P = kf1.x.copy(), kf1.P.copy()

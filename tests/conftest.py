@@ -47,6 +47,7 @@ FILE_TIERS: dict[str, str] = {
     "test_mapping.py": "unit",
     "test_metrics.py": "unit",
     "test_physics.py": "unit",
+    "test_mujoco_body.py": "unit",
     "test_recorder.py": "unit",
     "test_safety.py": "unit",
     "test_sdnotify.py": "unit",

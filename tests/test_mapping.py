@@ -244,6 +244,25 @@ def test_contact_mapper_drops_the_roll_off_and_cuts_an_outer_corner():
     assert face1[:, 1].min() < 0.01 and face2[:, 0].max() == pytest.approx(x1 + 0.3, abs=0.01)
 
 
+def test_a_loop_closed_past_a_known_corner_stops_at_that_corner():
+    """A loop closes a little past its start, on the first face again, and the mission's
+    end releases that face's tail with no next face to cut it at: the guard's roll-off
+    round the corner ahead would land beyond it. That corner was cut on the first pass,
+    on the same line: the tail ends there."""
+    m = ContactMapper(GEOM, MappingConfig())
+    x1, ye = 1.0, 0.5
+    out = [_feed_fl(m, (x1, y), 0.0, 1) for y in np.arange(0.0, ye + 0.06, 0.002)]
+    out += [_feed_fl(m, (x, ye), -math.pi / 2, 2) for x in np.arange(x1 - 0.03, x1 + 0.4, 0.002)]
+    # ... round the loop to the face before the first (y = -0.4), then the first again
+    ys = -0.4
+    out += [_feed_fl(m, (x, ys), math.pi / 2, 5) for x in np.arange(x1 + 0.4, x1 - 0.03, -0.002)]
+    out += [_feed_fl(m, (x1, y), 0.0, 6) for y in np.arange(ys - 0.03, ye + 0.06, 0.002)]
+    pts = np.vstack(out + [m.flush()])
+    assert np.all(pts[:, 1] <= ye + 1e-9), pts[pts[:, 1] > ye]
+    face1 = pts[np.abs(pts[:, 0] - x1) < 1e-6]
+    assert face1[:, 1].max() > ye - 0.02 and face1[:, 1].min() < ys + 0.02
+
+
 def test_rest_geometry_would_miss_the_wall():
     """The bent centres matter: rims at rest would sit 1-2 cm inside the wall."""
     d_wall = 0.195

@@ -9,7 +9,6 @@ takes 1-2 minutes of wall time. One PX4 at a time, each on an instance number of
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import json
 import math
 import os
@@ -27,18 +26,13 @@ from sim_bridge.px4.flight import (
 )
 from sim_bridge.px4.hil import (
     G_M_S2,
-    PX4_ROTOR_ARM,
     ArmFeed,
     HilRun,
     QuadModel,
     QuadState,
     SensorNoise,
-    WallContact,
-    contact_wrench,
-    guard_forces,
     hil_sensor_msg,
     position_params,
-    step,
     vision_odometry_msg,
 )
 from sim_bridge.px4.launcher import (
@@ -50,7 +44,6 @@ from sim_bridge.px4.launcher import (
     params_script,
     why_no_build,
 )
-from sim_bridge.worlds import load_world
 from snamd.mavlink_io import MavlinkLink, Mode
 
 pytestmark = pytest.mark.px4
@@ -192,42 +185,6 @@ def test_snamd_arms_after_readiness_and_flies_free_air_on_sih(px4_build, tmp_pat
 
 # ------------------------------------------------------------ HIL: our physics as PX4's world
 
-def _hover_state(z_ned_m: float = -1.0) -> QuadState:
-    m = QuadModel()
-    return QuadState(pos_ned_m=np.array([0.0, 0.0, z_ned_m]), motor_u=np.full(4, m.hover_u))
-
-
-def test_hil_model_hovers_at_the_hover_command_and_falls_without_it():
-    m = QuadModel()
-    s = _hover_state()
-    for _ in range(250):
-        s = step(m, s, np.full(4, m.hover_u), 0.004)
-    assert s.pos_ned_m[2] == pytest.approx(-1.0, abs=1e-9)
-    assert np.allclose(s.rates_frd_rad_s, 0.0)
-    s = _hover_state()
-    for _ in range(100):                                   # 0.4 s with the motors off
-        s = step(m, s, np.zeros(4), 0.004)
-    assert 0.3 < s.pos_ned_m[2] + 1.0 < 0.8                # fell, g t^2 / 2 less the lag
-
-
-def test_hil_model_moments_follow_px4s_rotor_layout():
-    """CA_ROTOR*: KM > 0 rotors (0, 1) turn the nose right (+z FRD); the front rotors
-    (0, 2) pitch the nose up (+y FRD); the right rotors (0, 3) roll left (-x FRD)."""
-    m = QuadModel()
-    h = m.hover_u
-    for u, axis, sign in (((h + .1, h + .1, h - .1, h - .1), 2, +1),
-                          ((h + .1, h - .1, h + .1, h - .1), 1, +1),
-                          ((h + .1, h - .1, h - .1, h + .1), 0, -1)):
-        s = replace_motors(_hover_state(), u)
-        s = step(m, s, np.array(u), 0.004)
-        assert sign * s.rates_frd_rad_s[axis] > 0, (u, s.rates_frd_rad_s)
-
-
-def replace_motors(s: QuadState, u) -> QuadState:
-    return QuadState(s.pos_ned_m, s.vel_ned_m_s, s.q_frd_to_ned, s.rates_frd_rad_s,
-                     np.asarray(u, float))
-
-
 def test_hil_sensor_at_rest_reads_gravity_up_and_the_baro_altitude():
     rng = np.random.default_rng(0)
     quiet = SensorNoise(0.0, 0.0, 0.0, 0.0, 0.0)
@@ -291,107 +248,11 @@ def test_snamd_flies_free_air_on_hil_without_contact(px4_build, tmp_path):
     assert force["max_n"] < 1.5
 
 
-def _facing_east(e_m: float, vel_ned=(0.0, 0.0, 0.0)) -> QuadState:
-    h = math.pi / 4                                        # yaw_ned 90 deg: facing east
-    return QuadState(pos_ned_m=np.array([0.0, e_m, -1.0]), vel_ned_m_s=np.array(vel_ned),
-                     q_frd_to_ned=np.array([math.cos(h), 0.0, 0.0, math.sin(h)]))
-
-
-def test_wall_contact_pushes_the_guards_back_and_friction_opposes_sliding():
-    """box's west face is x = 1.0 m; XPLORER's guard rims reach 0.215 m ahead."""
-    c = WallContact.for_world(load_world("box"))
-    f, m = contact_wrench(c, _facing_east(0.70))
-    assert not f.any() and not m.any()                     # 8.5 cm short of the wall
-    f, m = contact_wrench(c, _facing_east(0.789))          # both front guards 4 mm in
-    assert f[1] == pytest.approx(-2 * c.k_n_m * 0.004, rel=0.05) and f[0] == 0.0
-    assert m[2] == pytest.approx(0.0, abs=1e-9)            # symmetric: no yaw moment
-    f, m = contact_wrench(c, _facing_east(0.789, vel_ned=(0.1, 0.0, 0.0)))   # sliding north
-    assert f[0] == pytest.approx(-0.2 * abs(f[1]), rel=1e-6)
-
-
-def _pressed_on_the_west_face(yaw_off_deg: float = 0.0) -> QuadState:
-    """Facing east, the front guards 1 mm into box's west face (x = 1.0 m)."""
-    h = math.radians(90.0 + yaw_off_deg) / 2
-    return QuadState(pos_ned_m=np.array([0.0, 0.786, -1.0]),
-                     q_frd_to_ned=np.array([math.cos(h), 0.0, 0.0, math.sin(h)]),
-                     motor_u=np.full(4, QuadModel().hover_u))
-
-
-def test_a_guard_pressed_on_a_wall_bends_its_arm_until_the_spring_holds_its_moment():
-    """Pushed square onto box's west face with 1.25 N: the wall holds the push on the two
-    front guards, each arm bent until k theta = (guard - hinge) x F; a wall ahead pushes
-    the front guards back, so the front-left arm (45 deg) bends CCW, the front-right
-    (315 deg) as much CW, the rear arms stay straight. The bent arms move the front rotors
-back (a pitching moment PX4 would hold), so the attitude is held level here."""
-    m = QuadModel()
-    c = WallContact.for_world(load_world("box"), m.vehicle)
-    s = _pressed_on_the_west_face()
-    push = np.array([0.0, 1.25, 0.0])                      # east, NED
-    level = s
-    for _ in range(3000):                                  # 6 s, held level (no PX4 here)
-        s = step(m, s, np.full(4, m.hover_u), 0.002, c, push_ned_n=push)
-        s = dataclasses.replace(s, q_frd_to_ned=level.q_frd_to_ned,
-                                rates_frd_rad_s=level.rates_frd_rad_s)
-    f, hinges, guards = guard_forces(c, s)
-    assert f.sum(axis=0) == pytest.approx([-1.25, 0.0], abs=0.01)         # ENU: west
-    moment = (guards[:, 0] - hinges[:, 0]) * f[:, 1] - (guards[:, 1] - hinges[:, 1]) * f[:, 0]
-    k = m.vehicle.arm_stiffness_nm_rad
-    assert k * s.arm_bend_rad == pytest.approx(moment, abs=1e-4)
-    assert s.arm_bend_rad[0] > math.radians(1.0)
-    assert s.arm_bend_rad[3] == pytest.approx(-s.arm_bend_rad[0], abs=1e-6)
-    assert s.arm_bend_rad[[1, 2]] == pytest.approx(0.0, abs=1e-6)
-
-
-def test_an_arm_stops_at_its_limit():
-    m = QuadModel()
-    s = dataclasses.replace(_hover_state(), arm_bend_rad=np.radians([40.0, 0, 0, 0]))
-    for _ in range(200):
-        s = step(m, s, np.full(4, m.hover_u), 0.002)
-    assert abs(s.arm_bend_rad[0]) < math.radians(m.vehicle.arm_range_deg)  # sprung back
-
-
-def test_the_arms_lag_a_yaw_acceleration():
-    """The arms' inertia rides on springs: yawing the body from rest bends them backwards
-    (KM > 0 rotors 0 and 1 turn the nose right, clockwise seen from above: the arms bend
-    CCW relative to the body), the same on all four."""
-    m = QuadModel()
-    h = m.hover_u
-    u = np.array([h + .1, h + .1, h - .1, h - .1])
-    s = dataclasses.replace(_hover_state(), motor_u=u)
-    for _ in range(20):
-        s = step(m, s, u, 0.002)
-    assert s.rates_frd_rad_s[2] > 0.0
-    assert np.all(s.arm_bend_rad > 0.0)
-    assert np.ptp(s.arm_bend_rad) < 1e-3 * abs(s.arm_bend_rad).max() + 1e-12
-
-
-def test_rotors_sit_on_the_guards_and_px4_is_told_where():
-    m = QuadModel()
-    p = m.px4_params()
-    xy = m.rotor_xy_frd_m()
-    centres = m.geometry.guard_centres_body_m()
-    for i, arm in enumerate(PX4_ROTOR_ARM):
-        assert (p[f"CA_ROTOR{i}_PX"], p[f"CA_ROTOR{i}_PY"]) == pytest.approx(xy[i], abs=1e-4)
-        assert xy[i] == pytest.approx([centres[arm, 0], -centres[arm, 1]])    # FLU -> FRD
-    assert xy[0][0] > 0 and xy[0][1] > 0 and xy[1][0] < 0 and xy[1][1] < 0   # FR, RL
-    assert p["CA_ROTOR0_KM"] > 0 and p["CA_ROTOR2_KM"] < 0
-    bent = m.rotor_xy_frd_m(np.radians([10.0, 0, 0, 0]))                    # arm 0: FL
-    moved = np.flatnonzero(np.hypot(*(bent - xy).T) > 1e-9)
-    assert list(moved) == [PX4_ROTOR_ARM.index(0)]
-
-
-@pytest.mark.parametrize("family", ["rectangle", "polygon", "round", "concave", "room"])
-def test_the_contacts_surface_distance_is_the_worlds(family):
-    from sim_bridge.worldgen import generate_world
-    w = generate_world(family, 3).world()
-    c = WallContact.for_world(w)
-    pts = np.random.default_rng(1).uniform(-4.0, 8.0, (500, 2))
-    assert c.surface_distance_m(pts) == pytest.approx(w.surface_distance_m(pts), abs=1e-12)
-
-
 def test_vision_odometry_is_motion_capture_as_px4_takes_it():
     from pymavlink.dialects.v20 import common as mavlink2
-    s = _pressed_on_the_west_face(20.0)
+    h = math.radians(110.0) / 2                             # facing east-south-east
+    s = QuadState(pos_ned_m=np.array([0.0, 0.786, -1.0]),
+                  q_frd_to_ned=np.array([math.cos(h), 0.0, 0.0, math.sin(h)]))
     msg = vision_odometry_msg(s, 8000, np.random.default_rng(0), SensorNoise())
     assert msg.frame_id == mavlink2.MAV_FRAME_LOCAL_NED
     assert msg.estimator_type == mavlink2.MAV_ESTIMATOR_TYPE_VISION
@@ -430,21 +291,16 @@ def test_the_arm_feed_sends_bend_plus_bias_at_its_rate():
 
 def test_px4_flies_the_tactile_box_mission_on_our_physics(px4_build, tmp_path):
     """The tactile mission flown by PX4's controllers: the daemon talks only to PX4, the
-    walls push on our HIL physics' sprung guards, the arm angles reach snamd on their
-    feed and motion capture reaches EKF2 as external vision, as in the thesis' lab.
-    Measured here, 7 cold starts before the mapper's corner cuts held (2d05822): loop
-    closed 7 of 7 after 61-64 s, precision 100 %, mean error 1.6-2.0 mm, coverage 99.3-100 %
-    in 6 (94 % once), area accuracy 97.16-99.62 %. Since, five more: coverage 83.8, 94.0
-    and 95.3 % in 3 (a leading guard's bounce off a new face taken for its end, the face
-    then held at 0.8 N and mostly unmapped); with that fixed, 3 cold starts: loop closed
-    after 64.1-64.2 s, area accuracy 99.75-99.93 %, coverage 99.3-100 %, precision 100 %,
-    mean error 1.7-1.8 mm. A fresh-clone CI run then gave up at the fourth corner: the
-    leading arm read one tick of contact as the trailing guard let go, and the pivot was
-    taken 0.28 m out in free air; with that fixed, 3 cold starts: loop closed after
-    64.2-64.3 s, area 99.83-99.91 %, coverage 100 %, mean error 1.6-1.7 mm. Asserted, to
-    catch a regression and not the spread: the loop, precision >= 98 %, mean error <= 5 mm,
-    coverage >= 90 %, area >= 97 % (before the sprung arms and motion capture:
-    stuck_gave_up, coverage 74 %, precision 88.7 %)."""
+    walls push on the sprung guards of XPLORER's 6-DoF MuJoCo model, the arm angles reach
+    snamd on their feed and motion capture reaches EKF2 as external vision, as in the
+    thesis' lab. On the numpy body this replaced (12 cold starts over its fixes): loop
+    closed after 61-64 s, area 97.2-99.9 %, mean error 1.6-2.0 mm. On the MuJoCo body,
+    before the core took each arm's own mass out of its spring: loop closed 3 of 3, but
+    precision 96.4-98.9 % and area 72-75 % (a rear guard pulled by the vehicle's tilt read
+    as contact); with it: see docs/px4-sitl.md. Asserted, to catch a regression and not
+    the spread: the loop, precision >= 98 %, mean error <= 5 mm, coverage >= 90 %,
+    area >= 97 % (before the sprung arms and motion capture: stuck_gave_up, coverage 74 %,
+    precision 88.7 %)."""
     from sim_bridge.px4.flight import run_px4_demo
     m = run_px4_demo("box", tmp_path / "m", build=str(px4_build), max_time_s=150.0,
                      quiet=True)

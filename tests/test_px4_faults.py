@@ -1,10 +1,8 @@
 """The PX4 fault benchmark's pure pieces (benchmarks/px4_faults.py), no PX4 run: PX4's mode
-from a heartbeat, the mode changes, the ports and parameters read from PX4's text, and the
-HIL physics' external moment (the tilt fault's knock)."""
+from a heartbeat, the mode changes, the ports and parameters read from PX4's text. The
+tilt fault's knock on the HIL body is tests/test_mujoco_body.py's."""
 
 from __future__ import annotations
-
-import numpy as np
 
 from benchmarks.px4_faults import (
     FAULTS,
@@ -14,8 +12,6 @@ from benchmarks.px4_faults import (
     px4_mode,
     transitions,
 )
-from sim_bridge.px4.hil import QuadModel, QuadState, step
-from snamd.frames import roll_pitch_from_quat
 
 
 def _cm(main: int, sub: int = 0) -> int:
@@ -54,13 +50,3 @@ def test_the_onboard_port_and_parameters_are_read_from_px4s_text():
 def test_every_fault_of_the_table_is_there():
     assert set(FAULTS) >= {"sigkill", "sigterm", "takeover", "link_loss", "stale_odometry",
                            "tilt"}
-
-
-def test_an_external_moment_rolls_the_hil_body():
-    m = QuadModel()
-    s = QuadState(pos_ned_m=np.array([0.0, 0.0, -1.0]), motor_u=np.full(4, m.hover_u))
-    for _ in range(50):          # 0.1 s of 1.5 N m about FRD x
-        s = step(m, s, np.full(4, m.hover_u), 0.002, moment_frd_nm=np.array([1.5, 0, 0]))
-    assert abs(s.rates_frd_rad_s[0] - 1.5 * 0.1 / m.inertia_kg_m2[0]) < 1e-6   # 10 rad/s
-    roll, pitch = roll_pitch_from_quat(tuple(s.q_frd_to_ned))
-    assert abs(roll) > np.radians(25.0) and abs(pitch) < 1e-6

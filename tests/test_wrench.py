@@ -22,7 +22,14 @@ from snamd.config import VehicleConfig, WrenchConfig
 from snamd.frames import quat_from_thrust_axis_and_yaw, quat_to_rotmat, rot_body_to_world
 from snamd.types import ArmAngles, Odometry
 from snamd.vehicle import VehicleGeometry, unit
-from snamd.wrench import OdometryResidual, WrenchEstimator, arm_bends_rad, arm_spring_forces
+from snamd.wrench import (
+    OdometryResidual,
+    WrenchEstimator,
+    arm_bends_rad,
+    arm_inertial_moment_nm,
+    arm_spring_forces,
+    follows_imu,
+)
 
 G = WrenchConfig().gravity_m_s2
 M = VehicleConfig().mass_kg          # 1.2 kg
@@ -50,10 +57,17 @@ def equilibrium_bend(geom: VehicleGeometry, i: int, f_body: np.ndarray) -> float
     return th
 
 
-def bends_for(geom: VehicleGeometry, guard_forces: dict[int, np.ndarray]) -> np.ndarray:
+def bends_for(geom: VehicleGeometry, guard_forces: dict[int, np.ndarray],
+              f_ext_body_n: np.ndarray | None = None) -> np.ndarray:
+    """The bends under each guard's contact force; with ``f_ext_body_n``, the vehicle's
+    whole external force, each arm also carries its mass's share of it (the tilt the
+    rotors hold it with pulls on the guard's mass: snamd.wrench.arm_inertial_moment_nm)."""
     b = np.zeros(geom.n_arms)
-    for i, f in guard_forces.items():
-        b[i] = equilibrium_bend(geom, i, np.asarray(f, float))
+    share = (np.zeros(2) if f_ext_body_n is None else
+             -geom.cfg.arm_guard_mass_kg / geom.cfg.mass_kg * np.asarray(f_ext_body_n, float))
+    for i in range(geom.n_arms):
+        f = np.asarray(guard_forces.get(i, np.zeros(2)), float) + share
+        b[i] = equilibrium_bend(geom, i, f) if f.any() else 0.0
     return b
 
 
@@ -314,10 +328,12 @@ def test_a_missing_arm_loses_only_its_guard():
 def _wall_run(vehicle: VehicleConfig, yaw: float, f_body: np.ndarray, *,
               arms_mode: str = "bent", cfg: WrenchConfig | None = None,
               t_on: float = 0.5, t_end: float = 2.0, dt: float = 0.02, ramp_s: float = 0.0,
-              conformed: bool = True):
+              conformed: bool = True, accelerometer: bool = True):
     """Hover, then from t_on a wall pressing with ``f_body`` (shared by the guards a straight
     wall touches), reached as a step or a linear ramp over ``ramp_s``; the rotors balance it
-    (a = 0). Returns (times, world estimates, covariances, true world force, t_on)."""
+    (a = 0), and each arm carries its guard mass's share of the force too, which the
+    odometry's accelerometer (``accelerometer``) lets the estimator take out.
+    Returns (times, world estimates, covariances, true world force, t_on)."""
     geom = VehicleGeometry(vehicle)
     est = WrenchEstimator(vehicle, cfg or WrenchConfig())
     rot = rot_body_to_world(yaw)
@@ -330,14 +346,21 @@ def _wall_run(vehicle: VehicleConfig, yaw: float, f_body: np.ndarray, *,
         t = k * dt
         scale = 0.0 if t < t_on - 1e-12 else min((t - t_on + dt) / max(ramp_s, dt), 1.0)
         f = scale * f_world
-        bends = bends_for(geom, {i: scale * f_body / len(touched) for i in touched})
+        o = odom(t, (0, 0, 0), hover_thrust(-f), yaw)
+        # at rest (a = 0) the accelerometer reads gravity's opposite (body FLU), whose
+        # x-y, tilted with the thrust, loads each guard's mass
+        sf = quat_to_rotmat(o.q_wb).T @ np.array([0.0, 0.0, 9.80665])
+        bends = bends_for(geom, {i: scale * f_body / len(touched) for i in touched},
+                          vehicle.mass_kg * sf[:2])
         if arms_mode == "bent":
             arms = ArmAngles(t, _raw_angles(geom, bends))
         elif arms_mode == "none_entries":
             arms = ArmAngles(t, (None,) * 4)
         else:
             arms = None
-        x, p, _ = est.update(t, odom(t, (0, 0, 0), hover_thrust(-f), yaw), arms, conformed)
+        if accelerometer:
+            o = dataclasses.replace(o, specific_force_body_m_s2=tuple(float(c) for c in sf))
+        x, p, _ = est.update(t, o, arms, conformed)
         ts.append(t)
         xs.append(x)
         ps.append(p)
@@ -622,3 +645,63 @@ def test_the_velocity_residual_setting_ignores_the_accelerometer():
                                        0.0, (5.0, 5.0)))
     np.testing.assert_allclose(r, [0.0, 0.0], atol=1e-12)
     assert res.last_kind == "velocity"
+
+
+def test_an_arms_own_mass_is_not_contact():
+    """Pressed on a wall ahead, each arm also carries its guard's mass's share of the
+    external force (the rotors' tilt pulls the masses forwards, 0.4 deg for XPLORER at
+    1.25 N). Less that share the front guards read the wall's force exactly and the rear
+    ones nothing; taken as contact it would overstate the front pair and, with the rear
+    arms' noise on top, put rear guards on a wall they do not touch."""
+    vehicle = VehicleConfig()
+    geom = VehicleGeometry(vehicle)
+    cfg = WrenchConfig(arm_deadband_deg=0.1)            # below the 0.4 deg share
+    f_ext = np.array([-1.25, 0.0])
+    per_guard = {0: f_ext / 2, 3: f_ext / 2}
+    bends = bends_for(geom, per_guard, f_ext)
+    assert bends[1] < -math.radians(0.3) and bends[2] > math.radians(0.3)   # rear arms
+    inertial = arm_inertial_moment_nm(geom, vehicle.arm_guard_mass_kg, f_ext,
+                                      vehicle.mass_kg, bends)
+    af = arm_spring_forces(geom, bends, cfg, inertial_moment_nm=inertial)
+    assert list(af.in_contact) == [True, False, False, True]
+    np.testing.assert_allclose(af.f_body_n, f_ext, atol=1e-9)
+    naive = arm_spring_forces(geom, bends, cfg)
+    assert naive.in_contact[1] and naive.in_contact[2]
+    assert abs(naive.guard_f_body_n[0][0] / per_guard[0][0] - 1.0) > 0.03
+    none = arm_inertial_moment_nm(geom, 0.0, f_ext, vehicle.mass_kg, bends)
+    assert not none.any()
+
+
+def test_the_arms_masses_feel_the_accelerometer_only():
+    """The force an arm's mass feels comes from the accelerometer, instantaneous as the
+    arm's loading is, and from nothing else: without one the share stays in the arms (a
+    few per cent of a wall's force), which the fusion with the residual absorbs."""
+    vehicle = VehicleConfig()
+    est = WrenchEstimator(vehicle, WrenchConfig())
+    o = odom(0.0, (0, 0, 0), hover_thrust((0.0, 0.0)), 0.7)
+    est.kf.x = np.array([5.0, -5.0])                        # a fused estimate, ignored
+    assert est._f_ext_for_arms_body(o) is None
+    sf = dataclasses.replace(o, specific_force_body_m_s2=(-0.8, 0.1, 9.8))
+    np.testing.assert_allclose(est._f_ext_for_arms_body(sf),
+                               vehicle.mass_kg * np.array([-0.8, 0.1]))
+    bad = dataclasses.replace(o, specific_force_body_m_s2=(math.nan, 0.1, 9.8))
+    assert est._f_ext_for_arms_body(bad) is None
+    f_body = 1.5 * WALLS[FRONT][0]
+    exact = _wall_run(vehicle, 0.0, f_body)
+    without = _wall_run(vehicle, 0.0, f_body, accelerometer=False)
+    assert np.linalg.norm(exact[1][-1] - exact[3]) < 1e-3
+    assert np.linalg.norm(without[1][-1] - without[3]) > 3e-3
+
+
+def test_the_core_asks_for_the_accelerometer_when_it_reads_the_arms():
+    from snamd.config import load_config
+    cfg = load_config(None, "snamd")
+    assert follows_imu(cfg)
+    no_arms = dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle,
+                                                                   has_arm_sensors=False))
+    assert not follows_imu(no_arms)
+    assert follows_imu(dataclasses.replace(
+        no_arms, wrench=dataclasses.replace(cfg.wrench, residual="accelerometer")))
+    massless = dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle,
+                                                                    arm_guard_mass_kg=0.0))
+    assert not follows_imu(massless)

@@ -291,7 +291,7 @@ def run_px4_demo(world: str, out: Path, *, build: str | None = None,
                            ) from None
     w = load_world(world)
     # PX4's local origin is where the vehicle started: the daemon's frame is the world's
-    # shifted by the start (sim_bridge.px4.hil.contact_wrench places the walls the same way)
+    # shifted by the start (sim_bridge.px4.mujoco_body puts PX4's origin there)
     start = np.array([*w.start_xy_m, 0.0])
     pts = np.asarray(read_ply_points(r.out / "map.ply"), float).reshape(-1, 3) + start
     end = dm.get("end_reason")

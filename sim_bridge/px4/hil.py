@@ -3,23 +3,19 @@
 PX4 SITL started for airframe 10016 with no ``PX4_SIMULATOR`` runs ``simulator_mavlink``,
 which connects as a TCP client to port 4560+N and takes its clock from our HIL_SENSOR
 ``time_usec`` (lockstep): we send one HIL_SENSOR per 4 ms step (250 Hz: accelerometer,
-gyro, magnetometer, barometer), HIL_GPS at 10 Hz, and PX4 answers each step with one
-HIL_ACTUATOR_CONTROLS (motor commands 0..1) once all its modules have run it. Within a
-step the physics runs ``SUBSTEPS`` steps of 2 ms on that command.
+gyro, magnetometer, barometer), and position either as motion capture, external vision at
+100 Hz (ODOMETRY, the thesis' set-up), or as HIL_GPS at 10 Hz; PX4 answers each step with
+one HIL_ACTUATOR_CONTROLS (motor commands 0..1) once all its modules have run it. Within
+a step the physics runs ``SUBSTEPS`` steps of 2 ms on that command.
 
-The vehicle is XPLORER (:class:`QuadModel`): a 6-DoF rigid body of its mass, four rotors at
-its propeller guards' centres (PX4's control allocation is told the same positions,
-CA_ROTOR*_PX/PY, with PX4's quad-x yaw signs CA_ROTOR*_KM), thrust linear in the motor
-command with first-order motor lag, a hover command of 0.5 (MPC_THR_HOVER), on flat
-ground; and its four spring-loaded arms, each bending on its vertical hinge under the
-guard's contact force (:func:`step`). The world's obstacles push on the guards
-(:class:`WallContact`), and the arm angles reach the daemon through the same UDP feed the
-lock-step simulator sends (:class:`ArmFeed`). Frames: PX4's NED world and FRD body
-throughout; the quaternion is (w, x, y, z) from body FRD to NED; arm bends CCW seen from
-above, in snamd's arm order.
-
-Not here yet (issue 11): motion capture as external vision (position comes from HIL_GPS,
-the path PX4's default EKF2 settings fuse).
+The vehicle is XPLORER's 6-DoF MuJoCo model (:mod:`sim_bridge.px4.mujoco_body`): a free
+body with four rotors at its propeller guards' centres (PX4's control allocation is told
+the same positions, CA_ROTOR*_PX/PY, with PX4's quad-x yaw signs CA_ROTOR*_KM), motor lag,
+the four spring-loaded arms on their hinges, the world's obstacles against the guards,
+and a floor. The arm angles reach the daemon through the same UDP feed the lock-step
+simulator sends (:class:`ArmFeed`). Frames: PX4's NED world and FRD body throughout; the
+quaternion is (w, x, y, z) from body FRD to NED; arm bends CCW seen from above, in snamd's
+arm order.
 """
 
 from __future__ import annotations
@@ -30,21 +26,22 @@ import socket
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from functools import cached_property
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from snamd.arm_packet import encode_arm_packet
-from snamd.config import VehicleConfig
-from snamd.frames import yaw_pi_from_quat
-from snamd.vehicle import VehicleGeometry
+from snamd.frames import quat_to_rotmat
 
+from ..worlds import World
 from .launcher import COMPANION_PARAMS, STARTUP_DONE, Px4Sitl
+from .mujoco_body import G_M_S2, PX4_ROTOR_ARM, PX4_ROTOR_KM, MujocoQuad, QuadModel, QuadState
 
-G_M_S2 = 9.80665
+__all__ = ["G_M_S2", "PX4_ROTOR_ARM", "PX4_ROTOR_KM", "ArmFeed", "HilRun", "HilSimulator",
+           "MujocoQuad", "QuadModel", "QuadState", "SensorNoise", "hil_gps_msg",
+           "hil_sensor_msg", "position_params", "vision_odometry_msg"]
+
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0   # PX4 SITL's home
 # Earth's field there (WMM, about): 0.48 gauss, declination 3 deg, inclination 63.5 deg
 MAG_NED_GAUSS = np.array([0.2137, 0.0112, 0.4296])
@@ -54,6 +51,8 @@ SUBSTEPS = 2                    # physics at 2 ms: the guards' contact and the a
 GPS_EVERY = 25                  # 10 Hz
 VISION_PERIOD_S = 0.01          # motion capture as external vision at 100 Hz (the thesis')
 POSITION_SOURCES = ("gps", "vision")
+MAX_LAG_S = 0.05                # real time: a simulation behind the wall clock by more
+                                # than this resumes from now (see HilSimulator.run)
 ARM_FEED_PORT = 14660           # + PX4's instance number
 # HIL_SENSOR.fields_updated: accel 0x7, gyro 0x38, mag 0x1C0, baro (abs, alt, temp) 0x1A00
 FIELDS_IMU = 0x7 | 0x38
@@ -61,333 +60,8 @@ FIELDS_MAG = 0x1C0
 FIELDS_BARO = 0x1A00
 
 
-# PX4's quadrotor-x rotor order (CA_ROTOR0..3: front right, rear left, front left, rear
-# right) as snamd's arm indices (VehicleConfig.arm_azimuth_deg 45, 135, 225, 315 deg FLU:
-# front left, rear left, rear right, front right), and PX4's yaw-moment signs (KM > 0:
-# counter-clockwise seen from above, so its drag turns the body clockwise, nose right).
-PX4_ROTOR_ARM = (3, 1, 0, 2)
-PX4_ROTOR_KM = (0.05, 0.05, -0.05, -0.05)
-
-
-def _physics_defaults():
-    from ..sim_config import PhysicsConfig  # the lock-step model's arm mass and damping
-    return PhysicsConfig()
-
-
-@dataclass(frozen=True)
-class QuadModel:
-    """XPLORER as PX4's vehicle: mass, yaw inertia and arm geometry from snamd's
-    :class:`~snamd.config.VehicleConfig`, the arms' mass and damping from
-    :class:`sim_bridge.sim_config.PhysicsConfig` (the lock-step model's), a rotor at the
-    centre of each propeller guard.
-
-    Each arm is a rigid lever on a vertical hinge with a torsional spring
-    (``arm_stiffness_nm_rad``), damping and a stop at +-``arm_range_deg`` (a stiff spring
-    beyond it), its mass lumped at the guard: the bend is a degree of freedom of its own
-    (``QuadState.arm_bend_rad``, CCW seen from above positive, as the arm IMUs report it).
-    The rotor rides on the guard, so a bent arm moves its thrust. The rotors' yaw
-    moments act on the central body, as in :mod:`sim_bridge.physics` (whose planar model
-    applies the autopilot's yaw torque to the body). A vertical hinge passes roll and pitch
-    moments rigidly. Frames: PX4's NED world and FRD body; rotor positions FRD."""
-
-    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
-    roll_pitch_inertia_kg_m2: float = 0.015
-    hover_u: float = 0.5                 # MPC_THR_HOVER
-    motor_tau_s: float = 0.03
-    drag_n_s_m: float = 0.25             # linear air drag
-    arm_mass_kg: float = field(default_factory=lambda: _physics_defaults().arm_mass_kg)
-    arm_damping_nm_s_rad: float = field(
-        default_factory=lambda: _physics_defaults().arm_damping_nm_s_rad)
-    arm_own_inertia_kg_m2: float = field(
-        default_factory=lambda: _physics_defaults().arm_own_inertia_kg_m2)
-    stop_stiffness_nm_rad: float = 20.0  # beyond +-arm_range_deg
-    stop_damping_nm_s_rad: float = 0.2
-
-    def __post_init__(self) -> None:
-        if self.body_yaw_inertia_kg_m2 <= 0.0:
-            raise ValueError(f"vehicle.yaw_inertia_kg_m2 {self.vehicle.yaw_inertia_kg_m2:g} "
-                             f"is less than the arms carry about their hinges")
-
-    @property
-    def mass_kg(self) -> float:
-        return float(self.vehicle.mass_kg)
-
-    @cached_property
-    def geometry(self) -> VehicleGeometry:
-        return VehicleGeometry(self.vehicle)
-
-    @property
-    def n_arms(self) -> int:
-        return len(self.vehicle.arm_azimuth_deg)
-
-    @property
-    def arm_inertia_kg_m2(self) -> float:
-        """One arm about its hinge: its mass at the guard centre, plus its own."""
-        return self.arm_mass_kg * self.vehicle.arm_lever_m ** 2 + self.arm_own_inertia_kg_m2
-
-    @property
-    def body_yaw_inertia_kg_m2(self) -> float:
-        """The vehicle's yaw inertia less what the arms carry about their hinges."""
-        return float(self.vehicle.yaw_inertia_kg_m2) - self.n_arms * self.arm_inertia_kg_m2
-
-    @property
-    def inertia_kg_m2(self) -> tuple[float, float, float]:
-        return (self.roll_pitch_inertia_kg_m2, self.roll_pitch_inertia_kg_m2,
-                self.body_yaw_inertia_kg_m2)
-
-    @property
-    def thrust_max_n(self) -> float:
-        """Per rotor, so that four at ``hover_u`` carry the weight."""
-        return self.mass_kg * G_M_S2 / (4.0 * self.hover_u)
-
-    def guard_centres_flu_m(self, bend_rad: np.ndarray) -> np.ndarray:
-        """(n, 2) guard centres in the body (FLU) for the bends: snamd.vehicle's geometry,
-        without its NaN handling (a physics state is never NaN)."""
-        g = self.geometry
-        a = g.az_rad + bend_rad
-        return g.hinge_body_m + g.lever_m * np.column_stack((np.cos(a), np.sin(a)))
-
-    def rotor_xy_frd_m(self, bend_rad: np.ndarray | None = None,
-                       centres_flu_m: np.ndarray | None = None) -> np.ndarray:
-        """(4, 2) rotor positions (FRD x, y) in PX4's rotor order: the guard centres."""
-        c = (self.guard_centres_flu_m(np.zeros(self.n_arms) if bend_rad is None else bend_rad)
-             if centres_flu_m is None else centres_flu_m)[list(PX4_ROTOR_ARM)]
-        return np.column_stack((c[:, 0], -c[:, 1]))
-
-    def px4_params(self) -> dict[str, float | int]:
-        """PX4's control allocation and hover thrust for this vehicle (arms at rest)."""
-        out: dict[str, float | int] = {"CA_ROTOR_COUNT": 4,
-                                       "MPC_THR_HOVER": float(self.hover_u)}
-        for i, ((px, py), km) in enumerate(zip(self.rotor_xy_frd_m(), PX4_ROTOR_KM,
-                                               strict=True)):
-            out[f"CA_ROTOR{i}_PX"] = round(float(px), 4)
-            out[f"CA_ROTOR{i}_PY"] = round(float(py), 4)
-            out[f"CA_ROTOR{i}_KM"] = km
-        return out
-
-
-@dataclass(frozen=True)
-class QuadState:
-    pos_ned_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    vel_ned_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    q_frd_to_ned: np.ndarray = field(default_factory=lambda: np.array([1.0, 0, 0, 0]))
-    rates_frd_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    motor_u: np.ndarray = field(default_factory=lambda: np.zeros(4))
-    acc_ned_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))   # last step's
-    t_s: float = 0.0
-    arm_bend_rad: np.ndarray = field(default_factory=lambda: np.zeros(4))   # snamd's order
-    arm_rate_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(4))
-
-
-def rotmat(q: np.ndarray) -> np.ndarray:
-    """Body -> world rotation matrix of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
-def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """z of a x b for rows of planar vectors."""
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def step(model: QuadModel, s: QuadState, u_cmd: np.ndarray, dt: float,
-         contact: WallContact | None = None,
-         push_ned_n: np.ndarray | None = None,
-         moment_frd_nm: np.ndarray | None = None) -> QuadState:
-    """One physics step (semi-implicit Euler, dt <= 2 ms with contact); the ground is
-    z_ned = 0. ``contact``: the world's obstacles against the guards
-    (:func:`guard_forces`): each guard's force goes to the body through its hinge, its
-    moment about the hinge into the arm's spring, the spring's moment into the body.
-    ``push_ned_n``: any other external force on the centre of gravity (a test's push);
-    ``moment_frd_nm``: any other external moment on the body (a knock that tilts it)."""
-    u_cmd = np.clip(np.asarray(u_cmd, float), 0.0, 1.0)
-    u = s.motor_u + (u_cmd - s.motor_u) * min(1.0, dt / model.motor_tau_s)
-    thrust = model.thrust_max_n * u
-    centres = model.guard_centres_flu_m(s.arm_bend_rad)
-    xy = model.rotor_xy_frd_m(centres_flu_m=centres)
-    moment_frd = np.array([-(xy[:, 1] * thrust).sum(), (xy[:, 0] * thrust).sum(),
-                           (np.asarray(PX4_ROTOR_KM) * thrust).sum()])
-    r = rotmat(s.q_frd_to_ned)
-    f_ned = r @ np.array([0.0, 0.0, -thrust.sum()]) + np.array([0, 0, model.mass_kg * G_M_S2])
-    f_ned -= model.drag_n_s_m * s.vel_ned_m_s
-    if push_ned_n is not None:
-        f_ned = f_ned + push_ned_n
-    veh = model.vehicle
-    theta, theta_dot = s.arm_bend_rad, s.arm_rate_rad_s
-    lim = math.radians(veh.arm_range_deg)
-    over = np.sign(theta) * np.maximum(np.abs(theta) - lim, 0.0)
-    spring_up = (veh.arm_stiffness_nm_rad * theta + model.arm_damping_nm_s_rad * theta_dot
-                 + model.stop_stiffness_nm_rad * over
-                 + model.stop_damping_nm_s_rad * theta_dot * (over != 0.0))
-    tau_arm_up = -spring_up                     # on each arm about its hinge (up)
-    yaw_up = float(spring_up.sum())             # the springs' reaction on the body
-    if contact is not None:
-        f_enu, hinge_enu, guard_enu = guard_forces(contact, s, centres, dt=dt)
-        f_ned += np.array([f_enu[:, 1].sum(), f_enu[:, 0].sum(), 0.0])
-        yaw_up += float(_cross2(hinge_enu, f_enu).sum())
-        tau_arm_up = tau_arm_up + _cross2(guard_enu - hinge_enu, f_enu)
-    moment_frd[2] -= yaw_up                     # FRD z is down
-    if moment_frd_nm is not None:
-        moment_frd = moment_frd + moment_frd_nm
-    acc = f_ned / model.mass_kg
-    inertia = np.asarray(model.inertia_kg_m2)
-    w = s.rates_frd_rad_s
-    iw = inertia * w
-    gyro = np.array([w[1] * iw[2] - w[2] * iw[1], w[2] * iw[0] - w[0] * iw[2],
-                     w[0] * iw[1] - w[1] * iw[0]])                    # w x (I w)
-    w_dot = (moment_frd - gyro) / inertia
-    # an arm's absolute angle is the body's yaw plus its bend: its bend accelerates with
-    # its own moment less the body's yaw acceleration (up = -FRD z)
-    theta_ddot = tau_arm_up / model.arm_inertia_kg_m2 + w_dot[2]
-    vel = s.vel_ned_m_s + acc * dt
-    pos = s.pos_ned_m + vel * dt
-    w = w + w_dot * dt
-    theta_dot = theta_dot + theta_ddot * dt
-    theta = theta + theta_dot * dt
-    on_ground = pos[2] >= 0.0 and vel[2] >= 0.0
-    if on_ground:                       # resting on flat ground: no motion into it
-        pos = np.array([pos[0], pos[1], 0.0])
-        vel = np.zeros(3)
-        acc = np.zeros(3)
-        w = np.zeros(3)
-    q = s.q_frd_to_ned
-    wx, wy, wz = w
-    omega = np.array([[0, -wx, -wy, -wz], [wx, 0, wz, -wy], [wy, -wz, 0, wx],
-                      [wz, wy, -wx, 0]])
-    q = q + 0.5 * dt * (omega @ q)
-    q = q / np.linalg.norm(q)
-    if on_ground:                       # level on the ground, heading kept
-        yaw = yaw_pi_from_quat(q)     # the heading in the NED frame, ZYX
-        q = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
-    return QuadState(pos, vel, q, w, u, acc, s.t_s + dt, theta, theta_dot)
-
-
-@dataclass(frozen=True)
-class WallContact:
-    """The world's obstacles against XPLORER's four propeller guards (discs at their
-    centres, bent with their arms; snamd.vehicle's geometry): a spring-damper normal force
-    and Coulomb friction at each guard."""
-
-    world: Any
-    geometry: VehicleGeometry
-    # a compliant guard on a wall: 1.25 N at 4 mm, so every map point sits 3-4 mm inside
-    # the wall (the lock-step MuJoCo contact gives ~10 um). Measured on box under PX4: at
-    # 3000 N/m and 10 N s/m (0.4 mm) the mean error fell from 1.7 to 0.9 mm, but the
-    # stiffer, less damped contact bounced at the corners and the box's dimensions, which
-    # its extreme points set, came out 97.6-98.5 % instead of 98.8-99.6 %
-    k_n_m: float = 300.0
-    c_n_s_m: float = 5.0
-    friction: float = 0.2
-    # Coulomb friction regularised below this sliding speed, or below the speed one step of
-    # full friction would cancel on the lightest thing it acts on (an arm, its inertia at
-    # the guard), whichever is larger: explicit friction never reverses the sliding within
-    # a step (sim_bridge.physics does the same)
-    v_eps_m_s: float = field(default_factory=lambda: _physics_defaults().friction_v_eps_m_s)
-    arm_mass_at_guard_kg: float = 0.08
-
-    @classmethod
-    def for_world(cls, world, vehicle: VehicleConfig | None = None,
-                  model: QuadModel | None = None) -> WallContact:
-        m = model or QuadModel(vehicle or VehicleConfig())
-        return cls(world, VehicleGeometry(m.vehicle),
-                   arm_mass_at_guard_kg=m.arm_inertia_kg_m2 / m.vehicle.arm_lever_m ** 2)
-
-    @property
-    def guard_radius_m(self) -> float:
-        return self.geometry.guard_radius_m
-
-    @cached_property
-    def _segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Every obstacle as segments (a, b, half thickness) and circles (centre, radius):
-        the world's surfaces as arrays, for a physics loop at 500 Hz."""
-        from ..worlds import Polygon, Wall
-        segs: list[tuple[float, float, float, float, float]] = []
-        circles: list[tuple[float, float, float]] = []
-        for ob in self.world.obstacles:
-            if isinstance(ob, Polygon):
-                segs += [(*a, *b, 0.0) for a, b in ob.edges()]
-            elif isinstance(ob, Wall):
-                segs += [(*a, *b, ob.thickness_m / 2) for a, b in ob.centre_segments()]
-            else:
-                circles.append((*ob.center_m, ob.radius_m))
-        sg = np.array(segs, float).reshape(-1, 5)
-        ci = np.array(circles, float).reshape(-1, 3)
-        ab = sg[:, 2:4] - sg[:, 0:2]
-        return sg, ab, np.maximum((ab * ab).sum(axis=1), 1e-18), ci
-
-    def surface_distance_m(self, pts_xy: np.ndarray) -> np.ndarray:
-        """:meth:`sim_bridge.worlds.World.surface_distance_m`, vectorised over all the
-        world's surfaces at once (a test checks that the two agree)."""
-        sg, ab, l2, ci = self._segments
-        p = np.asarray(pts_xy, float).reshape(-1, 2)
-        best = np.full(len(p), np.inf)
-        if len(sg):
-            rel = p[:, None, :] - sg[None, :, 0:2]                        # (n, m, 2)
-            t = np.clip((rel * ab[None]).sum(axis=2) / l2[None], 0.0, 1.0)
-            d = np.hypot(*(rel - t[..., None] * ab[None]).transpose(2, 0, 1))
-            best = np.abs(d - sg[None, :, 4]).min(axis=1)
-        if len(ci):
-            d = np.abs(np.hypot(p[:, None, 0] - ci[None, :, 0], p[:, None, 1] - ci[None, :, 1])
-                       - ci[None, :, 2])
-            best = np.minimum(best, d.min(axis=1))
-        return best
-
-
 def _yaw_ned(q: np.ndarray) -> float:
     return math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
-
-
-def guard_forces(c: WallContact, s: QuadState, centres_flu_m: np.ndarray | None = None,
-                 eps_m: float = 1e-4, dt: float = 0.002
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each guard's force from the walls (n, 2, world ENU N) and, as offsets from the
-    centre of gravity in ENU, the hinges and the (bent) guard centres. World ENU = the
-    world's start + PX4's local (east, north): PX4's origin is where the vehicle started.
-    The guard's velocity counts the body's motion, its yaw rate and the arm's swing."""
-    n, e, _ = s.pos_ned_m
-    pos = np.asarray(c.world.start_xy_m, float) + np.array([e, n])
-    vel = np.array([s.vel_ned_m_s[1], s.vel_ned_m_s[0]])
-    yaw = math.pi / 2 - _yaw_ned(s.q_frd_to_ned)
-    rot = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
-    r_up = -float(s.rates_frd_rad_s[2])                  # yaw rate about ENU up
-    g = c.geometry
-    hinges = g.hinge_body_m @ rot.T
-    arms = (g.guard_centres_body_m(s.arm_bend_rad) if centres_flu_m is None
-            else centres_flu_m) @ rot.T
-    centres = pos + arms
-    forces = np.zeros((len(arms), 2))
-    radius = g.guard_radius_m
-    d0 = c.surface_distance_m(centres)
-    touching = np.flatnonzero(d0 < radius)
-    if touching.size == 0:
-        return forces, hinges, arms
-    near = centres[touching]
-    d_xy = c.surface_distance_m(np.concatenate([near + [eps_m, 0.0],
-                                                      near + [0.0, eps_m]])).reshape(2, -1)
-    for j, i in enumerate(touching):
-        grad = (d_xy[:, j] - d0[i]) / eps_m
-        nrm = grad / max(np.linalg.norm(grad), 1e-9)        # away from the surface
-        lever = arms[i] - hinges[i]
-        v_c = (vel + r_up * np.array([-arms[i, 1], arms[i, 0]])
-               + float(s.arm_rate_rad_s[i]) * np.array([-lever[1], lever[0]]))
-        vn = float(v_c @ nrm)
-        fn = max(0.0, c.k_n_m * (radius - d0[i]) - c.c_n_s_m * vn)
-        vt = v_c - vn * nrm
-        v_eps = max(c.v_eps_m_s, c.friction * fn * dt / c.arm_mass_at_guard_kg)
-        speed_t = max(float(np.linalg.norm(vt)), v_eps)
-        forces[i] = fn * nrm - c.friction * fn * vt / speed_t
-    return forces, hinges, arms
-
-
-def contact_wrench(c: WallContact, s: QuadState) -> tuple[np.ndarray, np.ndarray]:
-    """(force NED, moment FRD about the centre of gravity) of the walls on the guards, as
-    a rigid vehicle would take it (the arms at their present bend)."""
-    f, _, arms = guard_forces(c, s)
-    force = f.sum(axis=0)
-    torque = float(_cross2(arms, f).sum())
-    return np.array([force[1], force[0], 0.0]), np.array([0.0, 0.0, -torque])
 
 
 @dataclass
@@ -483,7 +157,7 @@ def pressure_hpa(alt_msl_m: float) -> float:
 
 def hil_sensor_msg(s: QuadState, t_us: int, rng: np.random.Generator,
                    noise: SensorNoise) -> mavlink2.MAVLink_hil_sensor_message:
-    r_t = rotmat(s.q_frd_to_ned).T
+    r_t = quat_to_rotmat(s.q_frd_to_ned).T
     spec_force = r_t @ (s.acc_ned_m_s2 - np.array([0.0, 0.0, G_M_S2]))
     acc = spec_force + rng.normal(0, noise.accel_m_s2, 3)
     gyro = s.rates_frd_rad_s + rng.normal(0, noise.gyro_rad_s, 3)
@@ -531,14 +205,15 @@ class HilStats:
 
 
 class HilSimulator:
-    """The TCP server ``simulator_mavlink`` connects to, stepping :func:`step` in lockstep.
+    """The TCP server ``simulator_mavlink`` connects to, stepping the MuJoCo body
+    (:class:`~sim_bridge.px4.mujoco_body.MujocoQuad`, in ``world``) in lockstep.
 
     ``real_time`` paces simulated time to the wall clock (a daemon attached runs in real
     time); without it PX4 and the physics run as fast as they can."""
 
     def __init__(self, port: int, *, model: QuadModel | None = None, real_time: bool = False,
                  seed: int = 0, noise: SensorNoise | None = None,
-                 contact: WallContact | None = None,
+                 world: World | None = None,
                  arm_feed: tuple[str, int] | None = None, position: str = "gps",
                  record_truth: bool = False):
         if position not in POSITION_SOURCES:
@@ -553,12 +228,12 @@ class HilSimulator:
         self.real_time = real_time
         self.rng = np.random.default_rng(seed)
         self.noise = noise or SensorNoise()
-        self.contact = contact
-        self.state = QuadState()
-        if contact is not None:           # facing the world's start heading
-            yaw_ned = math.pi / 2 - float(contact.world.start_yaw_rad)
-            self.state = QuadState(q_frd_to_ned=np.array([math.cos(yaw_ned / 2), 0.0, 0.0,
-                                                          math.sin(yaw_ned / 2)]))
+        # at the world's start, facing its start heading (no world: an empty floor)
+        self.body = MujocoQuad(self.model, world)
+        if abs(self.body.dt_s * SUBSTEPS - STEP_US * 1e-6) > 1e-9:
+            raise ValueError(f"physics.dt_s {self.body.dt_s:g}: the HIL step is {SUBSTEPS} "
+                             f"physics steps of {STEP_US * 1e-3 / SUBSTEPS:g} ms")
+        self.state = self.body.state()
         self.u = np.zeros(4)
         # an external force (NED) and moment (FRD) until a simulated time: disturb()
         self._disturbance: tuple[np.ndarray, np.ndarray, float] | None = None
@@ -624,6 +299,7 @@ class HilSimulator:
         t0 = time.monotonic()
         n0 = self.stats.steps
         n_end = n0 + int(round(sim_s * 1e6 / STEP_US))
+        pace_t0, pace_n0 = t0, n0
         while self.stats.steps < n_end and not should_stop():
             k = self.stats.steps
             t_us = (k + 1) * STEP_US
@@ -640,8 +316,8 @@ class HilSimulator:
             push, moment = (d[0], d[1]) if d is not None and self.state.t_s < d[2] else \
                 (None, None)
             for _ in range(SUBSTEPS):
-                self.state = step(self.model, self.state, self.u,
-                                  STEP_US * 1e-6 / SUBSTEPS, self.contact, push, moment)
+                self.body.step(self.u, push, moment)
+            self.state = self.body.state()
             if self.arm_feed is not None:
                 self.arm_feed.poll(self.state)
             if self.truth is not None:
@@ -650,9 +326,14 @@ class HilSimulator:
                                    _yaw_ned(st.q_frd_to_ned)))
             self.stats.steps += 1
             if self.real_time:
-                ahead = (self.stats.steps - n0) * STEP_US * 1e-6 - (time.monotonic() - t0)
+                ahead = (self.stats.steps - pace_n0) * STEP_US * 1e-6 - (
+                    time.monotonic() - pace_t0)
                 if ahead > 0:
                     time.sleep(ahead)
+                elif ahead < -MAX_LAG_S:
+                    # fallen behind (PX4's boot, a loaded machine): the lag is dropped,
+                    # not caught up, or the world would run fast for the daemon
+                    pace_t0, pace_n0 = time.monotonic(), self.stats.steps
         self.stats.wall_s += time.monotonic() - t0
         return self.stats
 
@@ -662,7 +343,6 @@ class HilSimulator:
                 s.close()
         if self.arm_feed is not None:
             self.arm_feed.close()
-
 
 
 class HilRun:
@@ -676,7 +356,7 @@ class HilRun:
     udp`` reads them."""
 
     def __init__(self, build, *, model: QuadModel | None = None, real_time: bool = True,
-                 max_sim_s: float = 3600.0, seed: int = 0, world=None,
+                 max_sim_s: float = 3600.0, seed: int = 0, world: World | None = None,
                  arm_feed: bool = False, position: str = "gps", record_truth: bool = False):
         self.model = model or QuadModel()
         self.px4 = Px4Sitl(build, airframe=10016, simulator=None, model=None,
@@ -687,8 +367,7 @@ class HilRun:
         self.real_time = real_time
         self.max_sim_s = max_sim_s
         self.seed = seed
-        self.contact = (None if world is None else
-                        WallContact.for_world(world, model=self.model))
+        self.world = world
         self.with_arm_feed = arm_feed
         self.sim: HilSimulator | None = None
         self.error: BaseException | None = None
@@ -700,7 +379,7 @@ class HilRun:
         try:
             self.sim = HilSimulator(4560 + self.px4.instance, model=self.model,
                                     real_time=self.real_time, seed=self.seed,
-                                    contact=self.contact, arm_feed=self.arm_feed_addr,
+                                    world=self.world, arm_feed=self.arm_feed_addr,
                                     position=self.position, record_truth=self.record_truth)
         except BaseException:
             self.px4.stop()
