@@ -344,11 +344,7 @@ class ContactMapper:
         self._discard([q for q, b in zip(old_tail, beyond, strict=True) if b])
         s_e_new = float(e @ self._lam_w)
         self._head_s = s_e_new - self.EDGE_MARGIN_M
-        keep = [i for i, sp in enumerate(self._held_s) if sp >= self._head_s]
-        self._discard([q for q, sp in zip(self._held, self._held_s, strict=True)
-                       if sp < self._head_s])
-        self._held = [self._held[i] for i in keep]
-        self._held_s = [self._held_s[i] for i in keep]
+        self._keep_held([sp >= self._head_s for sp in self._held_s])
         self._face_pts = [p for p in self._face_pts if self._s(p) >= self._head_s]
         self._line = RunningLine(self._lam_w)
         for p in self._face_pts:
@@ -370,10 +366,13 @@ class ContactMapper:
             s_e = float(e @ self._lam_w)
             if s_e < self._line.smin + self.LINE_M:
                 continue
-            beyond = [sp > s_e + self.EDGE_MARGIN_M for sp in self._held_s]
-            self._discard([q for q, b in zip(self._held, beyond, strict=True) if b])
-            self._held = [q for q, b in zip(self._held, beyond, strict=True) if not b]
-            self._held_s = [sp for sp, b in zip(self._held_s, beyond, strict=True) if not b]
+            self._keep_held([sp <= s_e + self.EDGE_MARGIN_M for sp in self._held_s])
+
+    def _keep_held(self, keep: list[bool]) -> None:
+        """Keep the held points ``keep`` marks; the others are past a corner: discarded."""
+        self._discard([q for q, k in zip(self._held, keep, strict=True) if not k])
+        self._held = [q for q, k in zip(self._held, keep, strict=True) if k]
+        self._held_s = [sp for sp, k in zip(self._held_s, keep, strict=True) if k]
 
     def flush(self) -> np.ndarray:
         """Release every held point (end of the mission)."""

@@ -97,25 +97,22 @@ def arm_bends_rad(geom: VehicleGeometry, arms: ArmAngles | None, t_s: float,
 
 
 def arm_inertial_moment_nm(geom: VehicleGeometry, guard_mass_kg: float,
-                           f_ext_body_n: np.ndarray, mass_kg: float,
+                           specific_force_body_m_s2: np.ndarray,
                            bend_rad: np.ndarray) -> np.ndarray:
-    """The moment about each hinge of the arm's own mass, which is not contact (NaN where
-    ``bend_rad`` is).
+    """The moment about each hinge of the arm's own mass, which is not contact.
 
     In the body frame the guard's mass ``m`` feels ``-m f_sp`` (``f_sp``: the body's
-    specific force, gravity less the acceleration), whose moment about the hinge is
-    ``-m L t . f_sp``; the spring holds it as it holds a contact. A quadrotor's thrust
-    acts along its body z, so across the body ``f_sp`` is the external force over the
-    vehicle's mass: pressed on a wall with 1.25 N, XPLORER tilts 6 deg to hold it and
-    each arm bends 0.4 deg (0.06 N at its guard) with no contact of its own, and on PX4's
-    6-DoF flights a rear guard's noise on top read as contact (docs/px4-sitl.md). The
-    force comes from the accelerometer (:meth:`WrenchEstimator._f_ext_for_arms_body`);
-    the daemon follows PX4's HIGHRES_IMU for it whenever the arms are read."""
-    if guard_mass_kg <= 0.0:
-        return np.where(np.isfinite(bend_rad), 0.0, np.nan)
+    specific force, gravity less the acceleration, what an accelerometer reads), whose
+    moment about the hinge is ``-m L t . f_sp``; the spring holds it as it holds a contact.
+    A quadrotor's thrust acts along its body z, so across the body ``f_sp`` is the external
+    force over the vehicle's mass: pressed on a wall with 1.25 N, XPLORER tilts 6 deg to
+    hold it and each arm bends 0.4 deg (0.06 N at its guard) with no contact of its own,
+    and on PX4's 6-DoF flights a rear guard's noise on top read as contact
+    (docs/px4-sitl.md). ``f_sp`` comes from the accelerometer
+    (:meth:`WrenchEstimator._specific_force_body`); the daemon follows PX4's HIGHRES_IMU
+    for it whenever the arms are read."""
     t = geom.arm_tangents_body(bend_rad)
-    f_sp = np.asarray(f_ext_body_n, float)[:2] / mass_kg
-    return np.where(np.isfinite(bend_rad), -guard_mass_kg * geom.lever_m * (t @ f_sp), np.nan)
+    return -guard_mass_kg * geom.lever_m * (t @ np.asarray(specific_force_body_m_s2, float)[:2])
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> float:
@@ -150,7 +147,7 @@ def arm_spring_forces(geom: VehicleGeometry, bend_rad: np.ndarray, cfg: WrenchCo
     cov = np.zeros((2, 2))
     moment = geom.stiffness_nm_rad * b0
     if inertial_moment_nm is not None:
-        moment = moment - np.nan_to_num(inertial_moment_nm)
+        moment = np.where(ok, moment - inertial_moment_nm, 0.0)
     for i in range(n):
         if not ok[i] or abs(moment[i]) < deadband * geom.stiffness_nm_rad:
             continue
@@ -296,7 +293,6 @@ class WrenchEstimator:
         self.use_arms = vehicle.has_arm_sensors and cfg.source in ("fused", "arms")
         self.use_odom = cfg.source in ("fused", "odometry")
         self.residual = OdometryResidual(vehicle.mass_kg, cfg)
-        self.mass_kg = float(vehicle.mass_kg)
         self.guard_mass_kg = float(vehicle.arm_guard_mass_kg)
         kf = KalmanFilter(dim_x=2, dim_z=2)
         kf.x = np.zeros(2)
@@ -325,9 +321,9 @@ class WrenchEstimator:
         arm_f = None
         if self.use_arms:
             bends = arm_bends_rad(self.geom, arms, t_s, self.cfg.arm_timeout_s)
-            f_arms = self._f_ext_for_arms_body(odom)
-            inertial = None if f_arms is None else arm_inertial_moment_nm(
-                self.geom, self.guard_mass_kg, f_arms, self.mass_kg, bends)
+            sf = self._specific_force_body(odom)
+            inertial = None if sf is None or self.guard_mass_kg <= 0.0 else \
+                arm_inertial_moment_nm(self.geom, self.guard_mass_kg, sf, bends)
             vel_b = rot.T @ np.asarray(odom.vel_enu_m_s[:2], float)
             arm_f = arm_spring_forces(self.geom, bends, self.cfg, vel_b, odom.yaw_rate_rad_s,
                                       inertial)
@@ -357,17 +353,17 @@ class WrenchEstimator:
             kf.P = np.eye(2)
         return kf.x.copy(), kf.P.copy(), arm_f
 
-    def _f_ext_for_arms_body(self, odom: Odometry) -> np.ndarray | None:
-        """The external force the arms' masses feel (body x-y, N): the accelerometer's
-        specific force times the mass, None when the odometry carries none. Only the
-        accelerometer: it is instantaneous, as the arms' loading is. The odometry residual
-        lags an impact by its low-pass, and the fused estimate holds the arms' own
-        readings: taken out through either, the share misread first contacts in the
-        lock-step simulator (the world suite lost 21 of its 244 successes)."""
+    def _specific_force_body(self, odom: Odometry) -> np.ndarray | None:
+        """The specific force the arms' masses feel (body x-y, m/s^2): the accelerometer's,
+        None when the odometry carries none. Only the accelerometer: it is instantaneous,
+        as the arms' loading is. The odometry residual lags an impact by its low-pass, and
+        the fused estimate holds the arms' own readings: taken out through either, the
+        share misread first contacts in the lock-step simulator (the world suite lost 21
+        of its 244 successes)."""
         sf = odom.specific_force_body_m_s2
         if sf is None or not all(math.isfinite(c) for c in sf[:2]):
             return None
-        return self.mass_kg * np.array([float(sf[0]), float(sf[1])])
+        return np.array([float(sf[0]), float(sf[1])])
 
     def _moment_update(self, i: int, arm_f: ArmForces, rot: np.ndarray) -> None:
         """KF update with guard i's spring moment ``k theta = (c - h) x F`` (F: world).

@@ -660,15 +660,15 @@ def test_an_arms_own_mass_is_not_contact():
     per_guard = {0: f_ext / 2, 3: f_ext / 2}
     bends = bends_for(geom, per_guard, f_ext)
     assert bends[1] < -math.radians(0.3) and bends[2] > math.radians(0.3)   # rear arms
-    inertial = arm_inertial_moment_nm(geom, vehicle.arm_guard_mass_kg, f_ext,
-                                      vehicle.mass_kg, bends)
+    inertial = arm_inertial_moment_nm(geom, vehicle.arm_guard_mass_kg,
+                                      f_ext / vehicle.mass_kg, bends)
     af = arm_spring_forces(geom, bends, cfg, inertial_moment_nm=inertial)
     assert list(af.in_contact) == [True, False, False, True]
     np.testing.assert_allclose(af.f_body_n, f_ext, atol=1e-9)
     naive = arm_spring_forces(geom, bends, cfg)
     assert naive.in_contact[1] and naive.in_contact[2]
     assert abs(naive.guard_f_body_n[0][0] / per_guard[0][0] - 1.0) > 0.03
-    none = arm_inertial_moment_nm(geom, 0.0, f_ext, vehicle.mass_kg, bends)
+    none = arm_inertial_moment_nm(geom, 0.0, f_ext / vehicle.mass_kg, bends)
     assert not none.any()
 
 
@@ -680,12 +680,11 @@ def test_the_arms_masses_feel_the_accelerometer_only():
     est = WrenchEstimator(vehicle, WrenchConfig())
     o = odom(0.0, (0, 0, 0), hover_thrust((0.0, 0.0)), 0.7)
     est.kf.x = np.array([5.0, -5.0])                        # a fused estimate, ignored
-    assert est._f_ext_for_arms_body(o) is None
+    assert est._specific_force_body(o) is None
     sf = dataclasses.replace(o, specific_force_body_m_s2=(-0.8, 0.1, 9.8))
-    np.testing.assert_allclose(est._f_ext_for_arms_body(sf),
-                               vehicle.mass_kg * np.array([-0.8, 0.1]))
+    np.testing.assert_allclose(est._specific_force_body(sf), [-0.8, 0.1])
     bad = dataclasses.replace(o, specific_force_body_m_s2=(math.nan, 0.1, 9.8))
-    assert est._f_ext_for_arms_body(bad) is None
+    assert est._specific_force_body(bad) is None
     f_body = 1.5 * WALLS[FRONT][0]
     exact = _wall_run(vehicle, 0.0, f_body)
     without = _wall_run(vehicle, 0.0, f_body, accelerometer=False)

@@ -32,7 +32,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from snamd.arm_packet import encode_arm_packet
-from snamd.frames import quat_to_rotmat
+from snamd.frames import quat_to_rotmat, yaw_pi_from_quat
 
 from ..worlds import World
 from .launcher import COMPANION_PARAMS, STARTUP_DONE, Px4Sitl
@@ -58,10 +58,6 @@ ARM_FEED_PORT = 14660           # + PX4's instance number
 FIELDS_IMU = 0x7 | 0x38
 FIELDS_MAG = 0x1C0
 FIELDS_BARO = 0x1A00
-
-
-def _yaw_ned(q: np.ndarray) -> float:
-    return math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
 
 
 @dataclass
@@ -323,7 +319,7 @@ class HilSimulator:
             if self.truth is not None:
                 st = self.state
                 self.truth.append((st.t_s, *st.pos_ned_m, *st.vel_ned_m_s,
-                                   _yaw_ned(st.q_frd_to_ned)))
+                                   yaw_pi_from_quat(st.q_frd_to_ned)))
             self.stats.steps += 1
             if self.real_time:
                 ahead = (self.stats.steps - pace_n0) * STEP_US * 1e-6 - (
