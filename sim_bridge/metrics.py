@@ -6,8 +6,9 @@ true obstacle surfaces of a :class:`~sim_bridge.worlds.World` after the flight.
 * :func:`min_area_rectangle` - the minimum-area enclosing rectangle of a point set (from
   :mod:`snamd.geometry`, where the core's obstacle fits use it too).
 * :func:`compute_map_metrics` - precision, point-to-surface error, outline coverage (total,
-  per edge/panel and per obstacle), per-box dimensions and the thesis' area accuracy, and
-  storage rate.
+  per edge/panel and per obstacle), per-box dimensions and the thesis' area accuracy (of
+  the points' minimum-area rectangle, and of the outline the map product fits to them,
+  :func:`snamd.obstacle_fit.fit_outline`), and storage rate.
 * :func:`compute_mission_metrics` - the above plus the mission facts, JSON-ready.
 * :func:`format_summary_table` - a fixed-width text table for the terminal.
 
@@ -33,6 +34,7 @@ from sim_bridge.worlds import (
     obstacle_surface_distance_m,
 )
 from snamd.geometry import convex_hull, min_area_rectangle, points_in_polygon
+from snamd.obstacle_fit import fit_outline
 from snamd.occupancy import FREE, OCCUPIED, RESOLUTION_M, build_occupancy_grid
 
 __all__ = ["compute_map_metrics", "compute_mission_metrics", "compute_room_metrics",
@@ -305,6 +307,8 @@ def compute_map_metrics(world: World | None, map_points_xyz: Any, *, tol_m: floa
             "map_angle_rad": None,
             "rel_error": None,
             "area_accuracy": None,
+            "outline_dims_m": None,
+            "outline_area_accuracy": None,
         }
         if len(mine) >= BOX_MIN_POINTS:
             c, (lm, sm), ang = min_area_rectangle(mine)
@@ -318,6 +322,14 @@ def compute_map_metrics(world: World | None, map_points_xyz: Any, *, tol_m: floa
                     "rel_error": [(lm - dims[0]) / dims[0], (sm - dims[1]) / dims[1]],
                     # the thesis' definition (ch. 4.5): 1 - |A_map - A_true| / A_true
                     "area_accuracy": 1.0 - abs(a_map - true_area) / true_area,
+                })
+            # the same points as the map product describes them (obstacles.json): the
+            # fitted outline's area, where the extent above is set by the outermost points
+            fit = fit_outline(mine)
+            if fit.kind == "polygon" and fit.area_m2 > 0.0:
+                box.update({
+                    "outline_dims_m": list(fit.dimensions_m),
+                    "outline_area_accuracy": 1.0 - abs(fit.area_m2 - true_area) / true_area,
                 })
         out["boxes"].append(box)
     return to_jsonable(out)
@@ -557,7 +569,7 @@ def format_summary_table(metrics: Mapping[str, Any]) -> str:
     boxes = m.get("boxes") or []
     if boxes:
         lines.append("boxes            true [m]        map [m]         err long/short   "
-                     "area acc")
+                     "area acc   outline fit")
         for b in boxes:
             t = b["true_dims_m"]
             md = b.get("map_dims_m")
@@ -567,6 +579,7 @@ def format_summary_table(metrics: Mapping[str, Any]) -> str:
                 + (f"{md[0]:6.3f} x {md[1]:6.3f}  " if md else f"{'-':<17} ")
                 + (f"{100 * re[0]:+6.2f} / {100 * re[1]:+6.2f} %  " if re else f"{'-':<17} ")
                 + _pct(b.get("area_accuracy"), 2)
+                + f"   {_pct(b.get('outline_area_accuracy'), 2):>8}"
                 + f"   ({b['points']} pts)")
     cbp = m.get("coverage_by_part") or {}
     if cbp:

@@ -122,9 +122,11 @@ class Core:
 
         guards = arm_f.in_contact if arm_f is not None and arm_f.n_ok == self.geom.n_arms \
             else None
+        ringing = arm_f is not None and arm_f.ringing
         out = self.fsm.step(FsmInput(t_s, dt, pos[:2], yaw, yaw_rate_f, f_filt, guards,
                                      None if arm_f is None else arm_f.bend_rad,
-                                     None if guards is None else arm_f.guard_normal_body))
+                                     None if guards is None else arm_f.guard_normal_body,
+                                     ringing))
         events += out.events      # typed by the state machine itself (MissionEvent)
 
         # mapping hysteresis (lab code: on above f_map, off when both components < f_map_stop)
@@ -147,7 +149,9 @@ class Core:
         # (and the axis-aligned normal of the arm model does not hold while the guard rolls)
         map_states = IN_CONTACT_STATES \
             if self.cfg.mapping.mapper == "block" else (State.TACTILE_TRAVERSAL,)
-        if self.mapping_on and out.state in map_states:
+        # (nor from arms swinging after a yaw snap: PX4 over HIL put 12 points 0.2-0.5 m
+        # out in free air past a block's end)
+        if self.mapping_on and out.state in map_states and not ringing:
             cn = out.contact_normal_body
             pcn = AXES[out.prev_contact_normal] if out.prev_contact_normal else None
             guard_f = arm_f.guard_f_body_n if arm_f is not None and arm_f.n_ok > 0 else None

@@ -168,6 +168,7 @@ class FsmInput:
     guard_contact: np.ndarray | None = None   # per guard, from the arm springs (None: rigid)
     bend_rad: np.ndarray | None = None        # per arm, minus neutral (NaN: missing)
     guard_normal_body: np.ndarray | None = None   # per guard, the side pushing it (arm model)
+    arms_ringing: bool = False    # the arms swing after a yaw snap (wrench.ArmRinging)
 
 
 @dataclass
@@ -451,6 +452,7 @@ class SnamFsm:
                        event: Event) -> None:
         self._press_s = 0.0
         self._blocked_s = 0.0
+        self._lead_touch_s = 0.0
         self.turn_sign = sign
         self.turned_rad = 0.0
         self.turn_yaw = self.yaw_adm.value_unwrapped
@@ -883,6 +885,11 @@ class SnamFsm:
             # too, and pivots about the edge with that guard. Rigid: only the second step.
             gc = inp.guard_contact
             trail, lead = self._trailing_guard(), self._leading_guard()
+            # after a yaw snap the arms' contact flags are their swing, not touches
+            # (wrench.ArmRinging): PX4 over HIL, slot_guard, three guards read contact, the
+            # leading one for 0.12 s out beyond the end - "back on the face" - and the
+            # pivot went 0.45 m out into free air, twice
+            ringing = inp.arms_ringing
             if gc is not None:
                 self._lead_on_s = self._lead_on_s + inp.dt_s if gc[lead] else 0.0
                 if gc[lead]:
@@ -911,7 +918,7 @@ class SnamFsm:
                 was_past = self._past_end
                 # (axis: the leading guard back on the face, pushed from the face's side
                 # for LEAD_ON_S with the body not twisted, says the face goes on too)
-                back_on = bool(gc[lead]) and (self.continuous or (
+                back_on = bool(gc[lead]) and not ringing and (self.continuous or (
                     self._lead_on_s >= self.LEAD_ON_S and self._twist_s == 0.0
                     and self._pushed_by_face(inp, lead)))
                 self._past_end = (self._past_end and not back_on) or (
@@ -921,13 +928,14 @@ class SnamFsm:
                 if self._past_end and not was_past and not self.continuous:
                     self._end_path = RunningLine(self._face_frame[1] if self._face_frame
                                                  is not None else rot @ self.lam_b)
-                trail_touch = bool(gc[trail])
+                trail_touch = bool(gc[trail]) and not ringing
             else:
                 trail_touch = in_contact
             # (past the face's end the leading guard is out beyond the edge: a touch of it
             # then is not the face - PX4 over HIL: one tick of it as the trailing guard let
             # go put the pivot 0.28 m out in free air and the turn found no face)
-            lead_touch = gc is not None and bool(gc[lead]) and not self._past_end
+            lead_touch = gc is not None and bool(gc[lead]) and not self._past_end and \
+                not ringing
             if trail_touch or lead_touch:
                 # the edge is where the last guard to touch (the trailing one, normally)
                 # leaves the face
@@ -1259,6 +1267,7 @@ class SnamFsm:
     FACE_LEARN_GAIN = 0.05         # per tick, the face line's running estimate
     FACE_CREEP_M = 0.002           # the most it may move outwards per tick
     NEXT_FACE_S = 0.3              # a blocked yaw or a press held this long: the next face
+    LEAD_TOUCH_S = 0.04            # the leading guard touching this long: the next face
     RECOVER_ARRIVED_M = 0.03
     RECOVER_PHASE_S = 6.0          # each recovery phase's time bound
     PROGRESS_CELLS_RESET = 20      # new cells in contact that forgive past recoveries
@@ -1309,10 +1318,19 @@ class SnamFsm:
             self._press_s = self._press_s + dt if f_n > th.f_turn_contact_n else 0.0
             # the leading guard pushed from the C_n side: the next face (pushed from ahead
             # it is only touching an edge or a wall's end on the way round)
+            # (a bend just past the arm's deadband counts only held for LEAD_TOUCH_S: one
+            # sample of it is the arm's noise - PX4 over HIL, slot_guard: -1.0 deg, 3 sigma
+            # of the BNO055's, ended a turn 48 deg short in free air; a bend of twice the
+            # deadband counts at once - a first touch often bounces off the face; and no
+            # touch while the arms swing after a yaw snap, wrench.ArmRinging)
             li = self._leading_guard()
-            lead = inp.guard_contact is not None and bool(inp.guard_contact[li]) and (
-                inp.guard_normal_body is None
+            touch = inp.guard_contact is not None and bool(inp.guard_contact[li]) and (
+                not inp.arms_ringing) and (inp.guard_normal_body is None
                 or float(inp.guard_normal_body[li] @ self.cn_b) < -0.5)
+            self._lead_touch_s = self._lead_touch_s + dt if touch else 0.0
+            firm = inp.bend_rad is None or abs(float(np.nan_to_num(inp.bend_rad[li]))) >= \
+                2.0 * math.radians(self.cfg.wrench.arm_deadband_deg)
+            lead = touch and (firm or self._lead_touch_s >= self.LEAD_TOUCH_S - 1e-9)
             if blocked or lead or self._press_s >= self.NEXT_FACE_S:
                 self._start_traversal(inp.t_s, self.cn, events,
                                       "next face: yaw blocked" if blocked else

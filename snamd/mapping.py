@@ -152,7 +152,7 @@ class ContactMapper:
         self.along_face = along_face
         self.cells: set[tuple[int, int]] = set()
         self._face: int | None = None
-        self._pending: dict[int, list[tuple[float, np.ndarray]]] = {}
+        self._pending: dict[int, list[np.ndarray]] = {}
         self._off_xy: dict[int, np.ndarray] = {}    # where a pending guard let go
         # current face: its direction, its points (for its line), and held points
         self._lam_w: np.ndarray | None = None
@@ -212,7 +212,7 @@ class ContactMapper:
         if face_id != self._face:
             if corner:            # concave corner: the old face reached the new wall
                 for lst in self._pending.values():
-                    confirmed += [p for _, p in lst]
+                    confirmed += lst
             self._pending = {}
             self._off_xy = {}
             self._end_face(out, confirmed)
@@ -239,12 +239,19 @@ class ContactMapper:
             if float(np.linalg.norm(pos[:2] - off)) > self.BREAK_M:
                 del self._pending[g]
                 del self._off_xy[g]
+        # how far the guard has gone on since a sample: the displacement of its contact
+        # point along the way it moves now. (Not the difference of the two points'
+        # coordinates along lambda, each taken with its own lambda: in axis mode lambda is
+        # a body axis and turns with the yaw, and that difference then moved with where
+        # the world's origin happened to be - round the tight end of a generated ellipse,
+        # the vehicle turning with the curve, a guard's 148 samples over 3 s never
+        # "went on" and 16 cm of the outline went unmapped.)
+        ahead_w = self._lam_w if self.along_face else lam_w
         for g, p in zip(idx, w, strict=True):
-            along = float(p[:2] @ (self._lam_w if self.along_face else lam_w))
             lst = self._pending.setdefault(int(g), [])
-            lst.append((along, p))
-            while lst and lst[0][0] <= along - self.CONFIRM_M:
-                confirmed.append(lst.pop(0)[1])
+            lst.append(p)
+            while lst and float((p[:2] - lst[0][:2]) @ ahead_w) >= self.CONFIRM_M:
+                confirmed.append(lst.pop(0))
         self._add_to_face(confirmed, out)
         return self._dedup(out)
 
@@ -377,7 +384,7 @@ class ContactMapper:
     def flush(self) -> np.ndarray:
         """Release every held point (end of the mission)."""
         out: list = []
-        pending = [p for lst in self._pending.values() for _, p in lst]
+        pending = [p for lst in self._pending.values() for p in lst]
         self._pending, self._off_xy = {}, {}
         self._add_to_face(pending, out)
         self._bound_by_known_corners()

@@ -43,6 +43,13 @@ class VehicleGeometry:
         self._rest_centres = self.hinge_body_m + self.lever_m * np.stack(
             [np.cos(a), np.sin(a)], axis=1)
 
+    def arm_period_s(self) -> float:
+        """The undamped natural period of an arm on its spring, the guard's mass at the
+        lever's end: ``2 pi sqrt(m L^2 / k)`` (XPLORER: 0.23 s). An arm set swinging by the
+        body (a yaw snap) rings at about this period."""
+        inertia = self.cfg.arm_guard_mass_kg * self.lever_m ** 2
+        return 2.0 * math.pi * math.sqrt(inertia / self.stiffness_nm_rad)
+
     def guard_centres_body_m(self, bend_rad: np.ndarray | None = None) -> np.ndarray:
         """(n, 2) guard centres for the given bends (zeros when None)."""
         if bend_rad is None:

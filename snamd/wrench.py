@@ -56,7 +56,7 @@ machine turns that into the contact normal ``C_n`` (the body side the obstacle i
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -81,6 +81,7 @@ class ArmForces:
     in_contact: np.ndarray        # (n,) bool
     n_ok: int                     # arms with a valid sample
     contact_moment_nm: np.ndarray  # (n,) the spring's moment less the arm's own mass's
+    ringing: bool = False          # just after a yaw snap: the bends are the arms' swing
 
 
 def arm_bends_rad(geom: VehicleGeometry, arms: ArmAngles | None, t_s: float,
@@ -284,6 +285,35 @@ def follows_imu(cfg) -> bool:
     return w.residual == "accelerometer" or arms
 
 
+class ArmRinging:
+    """Is the body's yaw just snapped, so that the arms still swing on their springs?
+
+    A guard slipping off an edge it was pressed on lets the autopilot's yaw loop swing the
+    body back at once (PX4 over HIL: 2.3-3.9 rad/s within 40 ms, where a traversal turns
+    at 0.9 rad/s at most). The arms' guards lag the swing and ring on their springs for
+    about a period (:meth:`VehicleGeometry.arm_period_s`), bending 10-16 deg with nothing
+    touching them: three or four guards read contact, their forces summed to 23 N. For
+    ``RING_PERIODS`` periods after the rate was above ``SNAP_RATE_RAD_S`` the bends say
+    nothing about contact. (The arms' own mass under the body's yaw acceleration could in
+    principle be taken out as :func:`arm_inertial_moment_nm` takes out the linear one,
+    but an arm's response to a 40 ms snap is its own ringing, not a quasi-static bend.)
+    """
+
+    SNAP_RATE_RAD_S = 1.5
+    RING_PERIODS = 1.5
+
+    def __init__(self, geom: VehicleGeometry):
+        self.ring_s = self.RING_PERIODS * geom.arm_period_s()
+        self._since_snap_s = math.inf
+
+    def update(self, dt_s: float, yaw_rate_rad_s: float) -> bool:
+        if abs(yaw_rate_rad_s) > self.SNAP_RATE_RAD_S:
+            self._since_snap_s = 0.0
+        else:
+            self._since_snap_s += dt_s
+        return self._since_snap_s < self.ring_s
+
+
 class WrenchEstimator:
     """Fused external force; `update` once per control tick."""
 
@@ -303,6 +333,7 @@ class WrenchEstimator:
         self._kf1 = KalmanFilter(dim_x=2, dim_z=1)     # for the one-guard moment update
         self._t: float | None = None
         self.last_arms: ArmForces | None = None
+        self.ringing = ArmRinging(self.geom)
 
     def update(self, t_s: float, odom: Odometry, arms: ArmAngles | None,
                conformed: bool = True) -> tuple[np.ndarray, np.ndarray, ArmForces | None]:
@@ -327,9 +358,12 @@ class WrenchEstimator:
             vel_b = rot.T @ np.asarray(odom.vel_enu_m_s[:2], float)
             arm_f = arm_spring_forces(self.geom, bends, self.cfg, vel_b, odom.yaw_rate_rad_s,
                                       inertial)
+            arm_f = replace(arm_f, ringing=self.ringing.update(dt, odom.yaw_rate_rad_s))
             self.last_arms = arm_f
             touching = np.flatnonzero(arm_f.in_contact)
-            if arm_f.n_ok > 0 and len(touching) == 1 and self.use_odom and not conformed:
+            if arm_f.ringing:
+                pass                    # the arms measure their own swing, not contact
+            elif arm_f.n_ok > 0 and len(touching) == 1 and self.use_odom and not conformed:
                 # one guard carries the whole force: its spring moment about the hinge is
                 # a scalar measurement exact for any direction; the residual does the rest
                 self._moment_update(int(touching[0]), arm_f, rot)

@@ -634,3 +634,34 @@ def test_the_scripted_flights_events_are_typed_and_a_ridden_out_fault_stays_an_i
     bad = Odometry(5.02, (math.nan, 0.0, 0.7), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), 0.0)
     (fault,) = core.step(5.02, bad).events
     assert fault.kind is EventKind.ODOMETRY_FAULT and fault.severity.name == "INFO"
+
+
+def test_nothing_is_mapped_while_the_arms_ring_after_a_yaw_snap():
+    """A yaw snap (wrench.ArmRinging: PX4 over HIL, a guard slipping off an edge) sets the
+    arms swinging; for their ring time the core feeds the mapper nothing (their bends are
+    the swing: PX4 over HIL put 12 points 0.2-0.5 m off the blocks) and the state machine
+    is told (FsmInput.arms_ringing); then mapping goes on."""
+    import dataclasses
+
+    from snamd.wrench import ArmRinging
+
+    script = Script(slide=0.1)
+    cfg = snamd_cfg()
+    core = Core(cfg)
+    ring_s = ArmRinging(core.geom).ring_s
+    t_snap = 4.0
+    emitted: list[tuple[float, int]] = []
+    for k in range(int(round(6.0 / DT))):
+        t = k * DT
+        od, arms = script.sample(t)
+        if abs(t - t_snap) < 1e-9:
+            od = dataclasses.replace(od, yaw_rate_rad_s=3.0)
+        out = core.step(t, od, arms)
+        emitted.append((t, len(out.new_map_points)))
+        if t_snap - 1e-9 <= t < t_snap + ring_s - DT:
+            assert core.estimator.last_arms.ringing
+    before = sum(n for t, n in emitted if t < t_snap - 1e-9)
+    during = sum(n for t, n in emitted if t_snap - 1e-9 <= t < t_snap + ring_s - DT)
+    after = sum(n for t, n in emitted if t >= t_snap + ring_s + DT)
+    assert before > 0 and after > 0
+    assert during == 0

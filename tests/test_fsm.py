@@ -60,7 +60,8 @@ class Drive:
         return rot_body_to_world(self.yaw)
 
     def step(self, f=(0.0, 0.0), yaw_rate: float = 0.0, gc=None, pos=None,
-             yaw: float | None = None, bend=None, normals=None) -> FsmOutput:
+             yaw: float | None = None, bend=None, normals=None,
+             ringing: bool = False) -> FsmOutput:
         if pos is not None:
             self.pos = np.asarray(pos, float)
         if yaw is not None:
@@ -68,7 +69,7 @@ class Drive:
         self.out = self.fsm.step(FsmInput(
             self.t, DT, self.pos.copy(), self.yaw, yaw_rate, np.asarray(f, float),
             None if gc is None else np.asarray(gc, bool), bend,
-            None if normals is None else np.asarray(normals, float)))
+            None if normals is None else np.asarray(normals, float), ringing))
         self.k += 1
         return self.out
 
@@ -648,6 +649,35 @@ def test_a_leading_guard_blip_past_the_face_end_does_not_move_the_edge():
     np.testing.assert_allclose(d.fsm._pivot_w, edge, atol=1e-9)
 
 
+def test_arms_ringing_after_a_yaw_snap_are_not_the_face_going_on():
+    """Past the face's end a guard slips off the edge and the held yaw snaps the body back
+    (PX4 over HIL, slot_guard: 3.6 rad/s); every arm rings on its spring and reads contact
+    for a few tenths of a second, the leading one pushed from the face's side, out beyond
+    the end. While the arms ring (wrench.ArmRinging) that is not "back on the face": the
+    end stands and the pivot is where the trailing guard left the face. The same touches
+    with the arms settled clear the end."""
+    lead_on = int(math.ceil(SnamFsm.LEAD_ON_S / DT)) + 1
+    gn = np.zeros((4, 2))
+    gn[FL] = gn[FR] = (-1.0, 0.0)
+    for ringing, cleared in ((True, False), (False, True)):
+        d = Drive("snamd", pos=(1.0, 2.0), yaw=0.4)
+        d.to_traversal(gc=FRONT)
+        follow_face(d, 2.0)
+        edge = trail_to_the_end(d)
+        assert d.fsm._past_end
+        for _ in range(lead_on + 1):
+            d.step(f=(-1.25, 0.0), gc=(True, True, True, True), pos=d.move([0, STEP_M]),
+                   normals=gn, ringing=ringing)
+        assert (not d.fsm._past_end) is cleared, ringing
+        if ringing:
+            for _ in range(10):
+                out = d.step(f=(0.0, 0.0), gc=NONE, pos=d.move([0, STEP_M]))
+                if out.state == State.TACTILE_TURNING:
+                    break
+            assert out.state == State.TACTILE_TURNING
+            np.testing.assert_allclose(d.fsm._pivot_w, edge, atol=1e-9)
+
+
 def _past_a_read_end(turn_deg: float) -> tuple[Drive, list[bool]]:
     """A face followed 2 s, the leading guard lifts (the end is read), and the trailing
     guard slides on in contact a guard spacing plus FACE_GOES_ON_M and more: straight on
@@ -859,9 +889,32 @@ def test_snamd_pivot_goes_on_while_the_leading_guard_is_pushed_from_ahead():
             break
     side = np.zeros((4, 2))
     side[0] = -AXES["+X"]                       # now pushed from the C_n side
-    out = d.step(gc=(True, False, False, False), normals=side)
+    # one tick of a bend just past the deadband is an arm's noise (PX4 over HIL: a 3-sigma
+    # sample ended a turn 48 deg short in free air); held for LEAD_TOUCH_S it is the next
+    # face; a firm bend (twice the deadband) is at once
+    deadband = math.radians(d.cfg.wrench.arm_deadband_deg)
+    faint = np.array([1.2 * deadband, 0.0, 0.0, 0.0])
+    out = d.step(gc=(True, False, False, False), normals=side, bend=faint)
+    assert out.state == State.TACTILE_TURNING
+    d.track()
+    out = d.step(gc=(False, False, False, False), normals=side, bend=0 * faint)
+    d.track()
+    for _ in range(round(SnamFsm.LEAD_TOUCH_S / DT) - 1):
+        out = d.step(gc=(True, False, False, False), normals=side, bend=faint)
+        assert out.state == State.TACTILE_TURNING
+        d.track()
+    out = d.step(gc=(True, False, False, False), normals=side, bend=faint)
     assert out.state == State.TACTILE_TRAVERSAL
     assert "next face: leading guard touches" in out.events[-1]
+    d2, _, _ = run_to_pivot(0.4)
+    d2.track()
+    for _ in range(400):
+        if d2.fsm.turned_rad > math.radians(d2.th.turn_min_deg) + 0.2:
+            break
+        d2.step()
+        d2.track()
+    out = d2.step(gc=(True, False, False, False), normals=side, bend=2.5 * faint)
+    assert out.state == State.TACTILE_TRAVERSAL
 
 
 def test_snamd_pivot_ends_when_the_leading_guard_touches_after_turn_min():

@@ -162,6 +162,47 @@ def test_contact_mapper_holds_unconfirmed_points_and_the_face_tail():
     assert len(pts) == 51                                    # one per 1 cm cell, 0 .. 0.50
 
 
+@pytest.mark.parametrize("centre", [(0.0, 0.0), (30.0, -20.0), (-7.0, 12.0)])
+def test_a_guard_rolling_round_a_curve_is_confirmed_wherever_the_origin_is(centre):
+    """Axis mode round a pillar: the body turns with the curve, so lambda (a body axis)
+    turns too. A guard has gone on when its contact point has moved CONFIRM_M along the
+    way it moves now; the difference of two points' coordinates along two different
+    lambdas is not that, and depended on where the world's origin was (a generated
+    ellipse: a guard's 148 samples over 3 s never confirmed, 16 cm of outline lost when
+    the guard let go). A quarter of a 0.3 m pillar, then the guard leaves."""
+    m = ContactMapper(GEOM, MappingConfig())
+    c, r = np.asarray(centre), 0.3
+    arc, out = [], []
+    # the wall on +X, moving along +Y round a convex curve: the body turns clockwise
+    for yaw in np.linspace(0.0, -math.pi / 2, 240):
+        rim = c - r * np.array([math.cos(yaw), math.sin(yaw)])
+        arc.append(rim)
+        out.append(m.update(**_fl_contact(rim, yaw, 1, True)))
+    for k in range(1, 40):                 # let go: the vehicle moves off, 8 cm
+        out.append(m.update(**_fl_contact(arc[-1] + [0.0, -0.002 * k], -math.pi / 2, 1,
+                                          False)))
+    out.append(m.flush())
+    mapped = np.vstack(out)[:, :2]
+    assert len(mapped) > 0
+    arc = np.asarray(arc)
+    # the arc up to the last CONFIRM_M before the guard let go is in the map
+    d = np.linalg.norm(arc[:, None, :] - mapped[None], axis=2).min(axis=1)
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(arc, axis=0), axis=1))]
+    confirmed_part = s <= s[-1] - ContactMapper.CONFIRM_M - 0.01
+    assert (d[confirmed_part] <= 0.02).mean() > 0.95
+
+
+def _fl_contact(rim_w, yaw, face_id, touching):
+    pos = np.array([*(np.asarray(rim_w, float) - rot_body_to_world(yaw) @ RIM_FL_B), 0.7])
+    gf, gn = np.zeros((4, 2)), np.zeros((4, 2))
+    if touching:
+        gf[0], gn[0] = (-1.2, 0.0), (-1.0, 0.0)
+    return dict(pos_enu_m=pos, yaw_rad=yaw, f_body_n=gf.sum(axis=0), guard_f_body_n=gf,
+                bend_rad=None, contact_normal_body=AXES["+X"], corner=False,
+                prev_contact_normal_body=None, move_dir_body=AXES["+Y"], face_id=face_id,
+                guard_normal_body=gn)
+
+
 def test_contact_mapper_keeps_a_flickering_guards_points():
     """A guard sharing a face's load with another flickers on and off it (a room's corner,
     the vehicle creeping out of it): breaks shorter than BREAK_M of the vehicle's travel

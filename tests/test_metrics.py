@@ -215,6 +215,27 @@ def test_thesis_box_numbers(box):
     assert "97.18 %" in format_summary_table(m)
 
 
+def test_box_outline_fit_beside_the_points_extent(box):
+    """Points scattered +-4 mm across the walls (PX4 over HIL: its estimate wanders 1 mm
+    while pressing on a wall): the points' minimum-area rectangle is set by the outermost
+    ones, the fitted outline (what obstacles.json gives) by all of them."""
+    p = rect_outline(*BOX_C, 1.22, 1.0, spacing=0.01)
+    c = np.asarray(BOX_C)
+    rng = np.random.default_rng(3)
+    out = p[:, :2] - c
+    # push each point along its face's outward normal (the larger coordinate's axis)
+    normal = np.where(np.abs(out[:, :1]) / 0.61 >= np.abs(out[:, 1:]) / 0.5,
+                      np.c_[np.sign(out[:, 0]), 0 * out[:, 0]],
+                      np.c_[0 * out[:, 0], np.sign(out[:, 1])])
+    p[:, :2] += normal * rng.uniform(-0.004, 0.004, (len(p), 1))
+    m = metrics(box, p)
+    (b,) = m["boxes"]
+    assert b["area_accuracy"] < 0.993
+    assert b["outline_dims_m"] == pytest.approx([1.22, 1.0], abs=0.002)
+    assert b["outline_area_accuracy"] > 0.997
+    assert "outline fit" in format_summary_table(m)
+
+
 def test_box_rotated_world():
     ang = math.radians(10)
     c, s = math.cos(ang), math.sin(ang)

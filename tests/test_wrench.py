@@ -23,6 +23,7 @@ from snamd.frames import quat_from_thrust_axis_and_yaw, quat_to_rotmat, rot_body
 from snamd.types import ArmAngles, Odometry
 from snamd.vehicle import VehicleGeometry, unit
 from snamd.wrench import (
+    ArmRinging,
     OdometryResidual,
     WrenchEstimator,
     arm_bends_rad,
@@ -704,3 +705,39 @@ def test_the_core_asks_for_the_accelerometer_when_it_reads_the_arms():
     massless = dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle,
                                                                     arm_guard_mass_kg=0.0))
     assert not follows_imu(massless)
+
+
+def test_arms_swinging_after_a_yaw_snap_are_not_contact():
+    """A yaw snap (PX4 over HIL: a guard slipping off an edge, the body swung back at
+    2.3-3.9 rad/s) sets the arms ringing: 10-16 deg of bend, nothing touching. For
+    RING_PERIODS of the arm's period after the rate was above SNAP_RATE_RAD_S the
+    estimate takes nothing from the arms and says so (ArmForces.ringing); after it, the
+    same bends count again. A traversal's own turning (0.9 rad/s) never rings."""
+    vehicle = VehicleConfig()
+    geom = VehicleGeometry(vehicle)
+    period = geom.arm_period_s()
+    assert period == pytest.approx(2 * math.pi * math.sqrt(
+        vehicle.arm_guard_mass_kg * vehicle.arm_lever_m ** 2 / vehicle.arm_stiffness_nm_rad))
+    ring = ArmRinging(geom)
+    assert not any(ring.update(0.02, 0.9) for _ in range(50))
+    assert ring.update(0.02, -2.0 * ArmRinging.SNAP_RATE_RAD_S)
+    n_ring = sum(ring.update(0.02, 0.0) for _ in range(100))
+    assert n_ring == pytest.approx(ArmRinging.RING_PERIODS * period / 0.02, abs=1.0)
+
+    bends = np.radians([12.0, -9.0, 0.0, 15.0])      # the swing: three guards "touch"
+    raw = tuple(float(b) for b in bends + geom.neutral_rad)
+
+    def estimate(rate: float) -> tuple[np.ndarray, bool]:
+        est = WrenchEstimator(vehicle, WrenchConfig())
+        for k in range(10):                            # hovering, arms at rest
+            o = odom(k * 0.02, (0, 0, 0), hover_thrust((0.0, 0.0)), 0.0)
+            est.update(o.t_s, o, ArmAngles(o.t_s, tuple(float(a) for a in geom.neutral_rad)))
+        o = dataclasses.replace(odom(0.2, (0, 0, 0), hover_thrust((0.0, 0.0)), 0.0),
+                                yaw_rate_rad_s=rate)
+        f, _, arm_f = est.update(0.2, o, ArmAngles(0.2, raw))
+        return f, arm_f.ringing
+
+    f_snap, ringing = estimate(3.0)
+    assert ringing and np.linalg.norm(f_snap) < 0.1
+    f_slow, ringing = estimate(0.5)
+    assert not ringing and np.linalg.norm(f_slow) > 0.3   # one update towards the bends
