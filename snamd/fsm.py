@@ -203,6 +203,7 @@ class SnamFsm:
         self.ctl = cfg.control
         self.ms = cfg.mission
         self.geom = VehicleGeometry(cfg.vehicle)
+        self._firm_bend_rad = self.FIRM_DEADBANDS * math.radians(cfg.wrench.arm_deadband_deg)
         self.yaw_adm = YawAdmittance(self.ctl.yaw_adm_wn_rad_s, self.ctl.yaw_adm_zeta)
         self.contact_adm = ContactAdmittance(self.ctl.contact_adm_m, self.ctl.contact_adm_d,
                                              self.ctl.contact_adm_k, self.ctl.contact_adm_max_m)
@@ -1268,6 +1269,7 @@ class SnamFsm:
     FACE_CREEP_M = 0.002           # the most it may move outwards per tick
     NEXT_FACE_S = 0.3              # a blocked yaw or a press held this long: the next face
     LEAD_TOUCH_S = 0.04            # the leading guard touching this long: the next face
+    FIRM_DEADBANDS = 2.0           # ... or at once, bent this many arm deadbands
     RECOVER_ARRIVED_M = 0.03
     RECOVER_PHASE_S = 6.0          # each recovery phase's time bound
     PROGRESS_CELLS_RESET = 20      # new cells in contact that forgive past recoveries
@@ -1328,8 +1330,8 @@ class SnamFsm:
                 not inp.arms_ringing) and (inp.guard_normal_body is None
                 or float(inp.guard_normal_body[li] @ self.cn_b) < -0.5)
             self._lead_touch_s = self._lead_touch_s + dt if touch else 0.0
-            firm = inp.bend_rad is None or abs(float(np.nan_to_num(inp.bend_rad[li]))) >= \
-                2.0 * math.radians(self.cfg.wrench.arm_deadband_deg)
+            firm = inp.bend_rad is None or \
+                abs(float(np.nan_to_num(inp.bend_rad[li]))) >= self._firm_bend_rad
             lead = touch and (firm or self._lead_touch_s >= self.LEAD_TOUCH_S - 1e-9)
             if blocked or lead or self._press_s >= self.NEXT_FACE_S:
                 self._start_traversal(inp.t_s, self.cn, events,

@@ -145,10 +145,9 @@ class ContactMapper:
         self.cfg = cfg
         self.min_force_n = min_force_n
         # ``along_face``: how far a guard has gone is measured along the face's own
-        # direction, not the current lambda. The two agree while lambda is a body axis
-        # (axis mode); with a continuous normal lambda turns within a face (a curve), and
-        # a point's projection on the turning lambda can run backwards as the vehicle
-        # goes forwards, so no point would ever be confirmed.
+        # direction (fixed when the face began), not the current lambda; the continuous
+        # normal uses it, its lambda turning within a face. Either way it is the
+        # displacement of the guard's contact point (see update).
         self.along_face = along_face
         self.cells: set[tuple[int, int]] = set()
         self._face: int | None = None
