@@ -206,6 +206,9 @@ class MissionConfig:
     loop_min_travel_m: float = num(2.0, 0.1, 1000.0)
     loop_min_extent_m: float = num(0.5, 0.0, 1000.0, "loop closure also needs the vehicle to "
                                    "have been this far from the first contact")
+    loop_min_turn_deg: float = num(200.0, 0.0, 720.0, "loop closure also needs the direction "
+                                   "of travel in contact to have turned this much since the "
+                                   "first contact (a full loop turns 360 deg; snamd/winding.py)")
     loop_overlap_m: float = num(0.5, 0.0, 5.0, "once the loop closes, go on in contact this "
                                 "much further before ending, so the stretch between the first "
                                 "touch and the first mapped point is mapped too")

@@ -90,10 +90,13 @@ The ``snamd`` profile keeps those states and adds:
   start (end reason ``nothing_found``). A Return that touches anything, arrives or runs
   out of its time bound ends the mission at once: no give-up flies on into the unknown;
 * loop closure: back within ``loop_tolerance_m`` of the first contact position after at
-  least ``loop_min_travel_m`` in contact, having been at least ``loop_min_extent_m`` from
-  it (2 m of pivots and recoveries round the first contact in an acute corner of a room
-  once closed a "loop" with no map) -> Done (loop closed), after ``loop_overlap_m`` more
-  in contact (0.5 m; the thesis profile 0): the first face is touched before the mapping
+  least ``loop_min_travel_m`` in contact, the path turned by at least
+  ``loop_min_turn_deg`` since (a loop turns it by a full turn; snamd/winding.py: a vehicle
+  back at its first contact by another way had not), having been at least
+  ``loop_min_extent_m`` from it (2 m of pivots and recoveries round the first contact in
+  an acute corner of a room once closed a "loop" with no map) -> Done (loop closed),
+  after ``loop_overlap_m`` more in contact (0.5 m; the thesis profile 0): the first face
+  is touched before the mapping
   settles (an oblique first contact, the vehicle still conforming), and without the
   overlap it is left out of the map (generated worlds, 100 flights: 71 -> 75 succeeded,
   round outlines 16 -> 18 of 20);
@@ -132,6 +135,7 @@ from .fsm_table import Event, next_state
 from .geometry import RunningLine
 from .types import EndReason, EventKind, MissionEvent, State
 from .vehicle import VehicleGeometry
+from .winding import PathWinding
 
 AXES = {"+X": np.array([1.0, 0.0]), "-X": np.array([-1.0, 0.0]),
         "+Y": np.array([0.0, 1.0]), "-Y": np.array([0.0, -1.0])}
@@ -274,6 +278,7 @@ class SnamFsm:
         self.travel_m = 0.0
         self.extent_m = 0.0     # farthest from the first contact, in contact
         self._closed_at_m: float | None = None   # travel_m when the loop closed (overlap)
+        self.winding = PathWinding()             # the path's turn in contact since then
         self.last_xy: np.ndarray | None = None
 
     # ------------------------------------------------------------------ helpers
@@ -687,10 +692,15 @@ class SnamFsm:
                 self._start_recover(inp.t_s, pos, inp.yaw_rad, events,
                                     f"no progress for {self.ms.stuck_time_s:g} s in contact",
                                     Event.NO_PROGRESS)
+        if self.first_contact_xy is not None:
+            self.winding.update(pos, rot @ self.lam_b if self.lam is not None else None,
+                                self.state == State.TACTILE_TRAVERSAL,
+                                self.state == State.TACTILE_TURNING)
         if (self.ms.loop_closure_enabled and self.first_contact_xy is not None
                 and self.state in IN_CONTACT_STATES
                 and self.travel_m >= self.ms.loop_min_travel_m
                 and self.extent_m >= self.ms.loop_min_extent_m
+                and abs(self.winding.total_rad) >= math.radians(self.ms.loop_min_turn_deg)
                 and self._closed_at_m is None
                 and np.linalg.norm(pos - self.first_contact_xy) < self.ms.loop_tolerance_m):
             self._closed_at_m = self.travel_m

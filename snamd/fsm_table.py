@@ -98,8 +98,8 @@ TRANSITIONS: tuple[Transition, ...] = (
     Transition(S.RETURN, E.RETURN_ENDED, S.DONE, "snamd",
                "back at the safe point, something in the way, or its deadline passed"),
     Transition(S.TACTILE_TRAVERSAL, E.LOOP_CLOSED, S.DONE, "snamd",
-               "back at the first contact after loop_min_travel in contact (thesis "
-               "profile too: its stop rule)"),
+               "back at the first contact after loop_min_travel in contact, the path "
+               "turned loop_min_turn_deg (thesis profile too: its stop rule)"),
     Transition(S.TACTILE_TURNING, E.LOOP_CLOSED, S.DONE, "snamd", "as from Traversal"),
     *(Transition(s, E.LOOP_CLOSED, S.DONE, "snamd",
                  "the loop had closed, and its mission.loop_overlap_m past it was cut short "

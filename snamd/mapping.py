@@ -49,11 +49,22 @@ def _to_world(pos: np.ndarray, yaw: float, pts_b: np.ndarray) -> np.ndarray:
     return np.stack([x, y, np.broadcast_to(z, x.shape)], axis=1)
 
 
+class _Sample(NamedTuple):
+    """A guard's contact sample not yet confirmed: the point, the guard's centre and
+    the normal its point was put along (world), and whether that was the guard's own
+    (``ContactMapper._path_normal_points``) rather than the arm model's body axis."""
+
+    p: np.ndarray
+    c: np.ndarray
+    d: np.ndarray
+    own: bool
+
+
 class _Pt(NamedTuple):
     """A confirmed contact sample and its slot: (face, 1 cm step along the face)."""
 
     p: np.ndarray
-    key: tuple[int | None, int]
+    key: tuple[int | None, int, int]
 
 
 def _off_line_m(pts: np.ndarray, line: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -131,9 +142,20 @@ class ContactMapper:
        A mission's end, or a next face that never grows long enough, releases them uncut.
 
     Held points are map data not yet vouched for; they are released by :meth:`flush`.
+
+    Curves: a guard's point goes along its own surface normal, square to the path its
+    centre slides on, where that differs from the arm model's body axis
+    (:meth:`_path_normal_points`), and the 1 cm slots that average the samples follow the
+    way lambda turns (:meth:`_slot_key`).
     """
 
     CONFIRM_M = 0.05
+    SAME_LINE_M = 0.02
+    PATH_NORMAL_M = 0.05
+    PATH_NORMAL_MIN_DEG = 8.0
+    PATH_NORMAL_MAX_DEG = 35.0
+    PATH_TRACE_MAX = 400
+    SLOT_TURN_DEG = 30.0
     BREAK_M = 0.03
     TAIL_M = 0.12
     LINE_M = 0.10
@@ -151,8 +173,10 @@ class ContactMapper:
         self.along_face = along_face
         self.cells: set[tuple[int, int]] = set()
         self._face: int | None = None
-        self._pending: dict[int, list[np.ndarray]] = {}
+        self._pending: dict[int, list[_Sample]] = {}
         self._off_xy: dict[int, np.ndarray] = {}    # where a pending guard let go
+        self._trace: dict[int, list[np.ndarray]] = {}   # a touching guard's centre path
+        self._slot_fam = 0                        # see _slot_key
         # current face: its direction, its points (for its line), and held points
         self._lam_w: np.ndarray | None = None
         self._face_pts: list[np.ndarray] = []
@@ -201,6 +225,13 @@ class ContactMapper:
         if self.cfg.height_m != 0.0:
             pos[2] = self.cfg.height_m
         w = _to_world(pos, yaw_rad, pts_b) if len(pts_b) else np.zeros((0, 3))
+        if face_id != self._face:
+            self._trace = {}     # a path normal from this face's slide only (not a pivot)
+        if guard_f_body_n is not None:
+            w, cw, dw, own = self._path_normal_points(idx, w, pos, yaw_rad, bend_rad,
+                                                      guard_f_body_n, guard_normal_body)
+        else:
+            cw, dw, own = w, np.zeros((len(w), 2)), np.ones(len(w), bool)
         if move_dir_body is None:
             return self._dedup(list(w))
         c, s = math.cos(yaw_rad), math.sin(yaw_rad)
@@ -211,7 +242,7 @@ class ContactMapper:
         if face_id != self._face:
             if corner:            # concave corner: the old face reached the new wall
                 for lst in self._pending.values():
-                    confirmed += lst
+                    confirmed += [q.p for q in lst]
             self._pending = {}
             self._off_xy = {}
             self._end_face(out, confirmed)
@@ -246,16 +277,165 @@ class ContactMapper:
         # the vehicle turning with the curve, a guard's 148 samples over 3 s never
         # "went on" and 16 cm of the outline went unmapped.)
         ahead_w = self._lam_w if self.along_face else lam_w
-        for g, p in zip(idx, w, strict=True):
+        # the slots' direction family: lambda's turn since the face began, in SLOT_TURN_DEG
+        turn = math.atan2(self._lam_w[0] * lam_w[1] - self._lam_w[1] * lam_w[0],
+                          float(self._lam_w @ lam_w))
+        self._slot_fam = int(round(math.degrees(turn) / self.SLOT_TURN_DEG))
+        for k, (g, p) in enumerate(zip(idx, w, strict=True)):
             lst = self._pending.setdefault(int(g), [])
-            lst.append(p)
-            while lst and float((p[:2] - lst[0][:2]) @ ahead_w) >= self.CONFIRM_M:
-                confirmed.append(lst.pop(0))
+            lst.append(_Sample(p, cw[k, :2].copy(), dw[k], bool(own[k])))
+            while lst and float((p[:2] - lst[0].p[:2]) @ ahead_w) >= self.CONFIRM_M:
+                confirmed.append(self._own_normal_point(lst.pop(0), cw[k, :2]))
+        self._confirm_behind(idx, w, ahead_w, confirmed)
         self._add_to_face(confirmed, out)
         return self._dedup(out)
 
+    def _path_normal_points(self, idx: np.ndarray, w: np.ndarray, pos: np.ndarray,
+                            yaw_rad: float, bend_rad: np.ndarray | None,
+                            guard_f_body_n: np.ndarray,
+                            guard_normal_body: np.ndarray | None) -> np.ndarray:
+        """The touching guards' points, each put where its *own* surface normal meets its
+        rim when that is known better than the arm model's.
+
+        The arm model's normal is a body axis (snamd/wrench.py: exact on a wall the body
+        is square to). On a curve it is not: two guards 0.26 m apart on a pillar of
+        r = 0.25 m each touch 23 deg off the axis, and ``c - r_g d`` then lies 7 mm
+        outside the pillar (generated circles: mean error 5.4 mm, over the 5 mm bound).
+        A guard sliding on a surface moves its centre parallel to it, so the normal at its
+        contact is square to the way its centre has gone over the last ``PATH_NORMAL_M``
+        (world frame, odometry and bend included; 2-3 deg of noise over that baseline,
+        half the chord's angle of lag on a curve). It is used when it differs from the
+        axis by ``PATH_NORMAL_MIN_DEG`` to ``PATH_NORMAL_MAX_DEG``: below, the axis is the
+        better of the two (a wall the body is square to), above, the centre did not slide
+        on the surface (pushed off it, or a pivot swinging it round an edge).
+        """
+        touching = {int(i) for i in idx}
+        for g in list(self._trace):
+            if g not in touching:
+                del self._trace[g]
+        n_t = len(idx)
+        dw = np.zeros((n_t, 2))
+        own = np.zeros(n_t, bool)
+        if not n_t:
+            return w, w, dw, own
+        bends = None if bend_rad is None else np.where(np.isfinite(bend_rad), bend_rad, 0.0)
+        cw = _to_world(pos, yaw_rad, self.geom.guard_centres_body_m(bends)[idx])
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        out = w.copy()
+        for k, g in enumerate(int(i) for i in idx):
+            d_b = guard_normal_body[g] if guard_normal_body is not None else \
+                guard_f_body_n[g] / max(float(np.linalg.norm(guard_f_body_n[g])), 1e-12)
+            dw[k] = (c * d_b[0] - s * d_b[1], s * d_b[0] + c * d_b[1])
+            tr = self._trace.setdefault(g, [])
+            tr.append(cw[k, :2].copy())
+            if len(tr) > self.PATH_TRACE_MAX:
+                del tr[0]
+            back = None
+            for m in range(len(tr) - 2, -1, -1):
+                if float(np.linalg.norm(tr[-1] - tr[m])) >= self.PATH_NORMAL_M:
+                    back = m
+                    break
+            if back is None:
+                continue
+            del tr[:back]
+            n = self._chord_normal(tr[0], tr[-1], dw[k])
+            if n is not None:
+                out[k, :2] = cw[k, :2] - self.geom.guard_radius_m * n
+                own[k] = True
+        return out, cw, dw, own
+
+    def _chord_normal(self, c0: np.ndarray, c1: np.ndarray, d_w: np.ndarray
+                      ) -> np.ndarray | None:
+        """The normal square to a guard centre's chord ``c0 -> c1``, on ``d_w``'s side,
+        if it is ``PATH_NORMAL_MIN_DEG`` to ``PATH_NORMAL_MAX_DEG`` off ``d_w``."""
+        t = c1 - c0
+        ln = float(np.linalg.norm(t))
+        if ln < 1e-9 or not np.any(d_w):
+            return None
+        n = np.array([-t[1], t[0]]) / ln
+        cos_nd = float(n @ d_w)
+        if cos_nd < 0.0:
+            n, cos_nd = -n, -cos_nd
+        lo = math.cos(math.radians(self.PATH_NORMAL_MIN_DEG))
+        hi = math.cos(math.radians(self.PATH_NORMAL_MAX_DEG))
+        return n if hi <= cos_nd <= lo else None
+
+    def _own_normal_point(self, smp: _Sample, c_now: np.ndarray) -> np.ndarray:
+        """A sample confirmed by its own guard, ``CONFIRM_M`` on: one put along the body
+        axis (the guard's first ``PATH_NORMAL_M`` on a face, no path behind it yet) is put
+        along the normal square to the guard centre's chord from it to now instead."""
+        if smp.own or float(np.linalg.norm(c_now - smp.c)) < 0.5 * self.PATH_NORMAL_M:
+            return smp.p
+        n = self._chord_normal(smp.c, c_now, smp.d)
+        if n is None:
+            return smp.p
+        p = smp.p.copy()
+        p[:2] = smp.c - self.geom.guard_radius_m * n
+        return p
+
+    def _confirm_behind(self, idx: np.ndarray, w: np.ndarray, ahead_w: np.ndarray,
+                        confirmed: list[np.ndarray]) -> None:
+        """Confirm the held samples of a guard that another guard is touching the same
+        line ``CONFIRM_M`` or more ahead of: the face goes on past them, so they are not
+        a roll-off round its end (filter 1 guards the *end* of a face, which no guard
+        behind a touching one is at).
+
+        Why: after a concave corner the new face's trailing guard, the one in the
+        corner, carries a light share of the press (0.2-0.3 N against the leading guard's
+        1.1-1.5 N, the held yaw a degree off the wall) and flickers under the mapper's
+        per-guard gate; its samples were dropped as a roll-off, and the first 17-22 cm
+        of every wall after a room's corner went unmapped (room-0020: 4 corners, reach
+        coverage 91.6 %). Only while the guard is off the face: touching, its own
+        progress confirms it, along its own normal (``_own_normal_point``). "The same
+        line": the other guard's contact point within
+        ``SAME_LINE_M`` of the line along ``ahead_w`` through the sample, so a guard on
+        the other side of a corridor, or on the next wall of a corner, vouches for
+        nothing.
+        """
+        if not len(idx):
+            return
+        across = np.array([-ahead_w[1], ahead_w[0]])
+        touching = {int(j) for j in idx}
+        for g, lst in self._pending.items():
+            if not lst or g in touching:      # touching: its own progress will tell
+                continue
+            keep = []
+            for smp in lst:
+                ok = False
+                for j, q in zip(idx, w, strict=True):
+                    if int(j) == g:
+                        continue
+                    d = q[:2] - smp.p[:2]
+                    if float(d @ ahead_w) >= self.CONFIRM_M and \
+                            abs(float(d @ across)) <= self.SAME_LINE_M:
+                        ok = True
+                        break
+                if ok:
+                    confirmed.append(smp.p)
+                else:
+                    keep.append(smp)
+            lst[:] = keep
+
     def _s(self, p: np.ndarray) -> float:
         return float(p[:2] @ self._lam_w)
+
+    def _slot_key(self, p: np.ndarray, grid: float) -> tuple:
+        """A point's slot: 1 cm steps along the face's direction, in the family of
+        directions lambda has turned to since the face began (``SLOT_TURN_DEG`` apart).
+
+        On a straight face the family stays 0 and the slots are the face's own. On a
+        curve the face's first direction stops measuring progress once the curve has
+        turned 90 deg from it: a pillar's far side fell into the slots of its near side,
+        whose means lay inside the pillar and whose later samples were dropped as
+        published. A family's direction is within ``SLOT_TURN_DEG / 2`` of lambda, so its
+        strips cross the curve where the guards are. (A place two guards pass in two
+        families is two slots; the world grid keeps one of their means.)"""
+        fam = self._slot_fam
+        a = math.radians(fam * self.SLOT_TURN_DEG)
+        c, s = math.cos(a), math.sin(a)
+        lam = self._lam_w
+        ref = np.array([c * lam[0] - s * lam[1], s * lam[0] + c * lam[1]])
+        return (self._face, fam, int(math.floor(float(p[:2] @ ref) / grid)))
 
     def _add_to_face(self, confirmed: list[np.ndarray], out: list[np.ndarray]) -> None:
         """Confirmed points of the current face: keep its tail (and, while the previous
@@ -268,7 +448,7 @@ class ContactMapper:
         self._face_pts += confirmed
         for p in confirmed:
             sp = self._s(p)
-            q = _Pt(p, (self._face, int(math.floor(sp / grid))))
+            q = _Pt(p, self._slot_key(p, grid))
             self._held.append(q)
             self._held_s.append(sp)
             self._line.add(p)
@@ -383,7 +563,7 @@ class ContactMapper:
     def flush(self) -> np.ndarray:
         """Release every held point (end of the mission)."""
         out: list = []
-        pending = [p for lst in self._pending.values() for p in lst]
+        pending = [q.p for lst in self._pending.values() for q in lst]
         self._pending, self._off_xy = {}, {}
         self._add_to_face(pending, out)
         self._bound_by_known_corners()

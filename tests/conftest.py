@@ -45,6 +45,7 @@ FILE_TIERS: dict[str, str] = {
     "test_imu_arms.py": "unit",
     "test_map_writer.py": "unit",
     "test_mapping.py": "unit",
+    "test_winding.py": "unit",
     "test_metrics.py": "unit",
     "test_physics.py": "unit",
     "test_mujoco_body.py": "unit",

@@ -1279,16 +1279,17 @@ def test_something_in_the_way_back_ends_the_return_there():
 
 def circle_loop(profile: str, r: float = 0.382, speed: float = 0.3, t_max: float = 12.0,
                 **sections):
-    """Contact at P0, then in contact round a circle through P0 (2.4 m) at ``speed``."""
+    """Contact at P0, then in contact round a pillar through P0 (2.4 m) at ``speed``: the
+    wall on the body's +X, going clockwise round it, the body turning with the wall."""
     d = Drive(profile, pos=(2.0, 1.0), yaw=0.0, **sections)
     d.to_traversal()
     p0 = d.fsm.first_contact_xy.copy()
-    centre = p0 + [0.0, r]
+    centre = p0 + [r, 0.0]
     rows = []
     for k in range(1, int(round(t_max / DT))):
-        a = -math.pi / 2 + speed * k * DT / r
+        a = math.pi - speed * k * DT / r
         pos = centre + r * np.array([math.cos(a), math.sin(a)])
-        out = d.step(f=(-1.25, 0.0), pos=pos)
+        out = d.step(f=(-1.25, 0.0), pos=pos, yaw=a - math.pi)
         rows.append((float(np.linalg.norm(pos - p0)), speed * k * DT, out))
         if out.state == State.DONE:
             break
@@ -1336,10 +1337,11 @@ def test_an_overlap_cut_short_still_ends_with_the_loop_closed():
     d = Drive("snamd", pos=(2.0, 1.0), yaw=0.0, mission={"loop_overlap_m": 2.0})
     d.to_traversal()
     p0 = d.fsm.first_contact_xy.copy()
-    centre = p0 + [0.0, 0.382]
+    centre = p0 + [0.382, 0.0]
     for k in range(1, closed_k + 10):
-        a = -math.pi / 2 + 0.3 * k * DT / 0.382
-        d.step(f=(-1.25, 0.0), pos=centre + 0.382 * np.array([math.cos(a), math.sin(a)]))
+        a = math.pi - 0.3 * k * DT / 0.382
+        d.step(f=(-1.25, 0.0), pos=centre + 0.382 * np.array([math.cos(a), math.sin(a)]),
+               yaw=a - math.pi)
     assert d.fsm._closed_at_m is not None and d.out.state == State.TACTILE_TRAVERSAL
     texts = []
     for _ in range(int(60.0 / DT)):         # nothing touched any more: free air
@@ -1349,6 +1351,37 @@ def test_an_overlap_cut_short_still_ends_with_the_loop_closed():
             break
     assert out.state == State.DONE and out.end_reason == EndReason.LOOP_CLOSED
     assert any("-> RECOVER" in t for t in texts), texts      # ended from Recover
+
+
+def _out_and_back(profile: str, **mission) -> tuple[Drive, list]:
+    """In contact 1.2 m out along +Y from the first contact, a U-turn round a point (the
+    body turning with it, the wall still on its +X), and 1.2 m back to the first contact:
+    2.7 m in contact, 1.2 m from it, the path turned by half a turn."""
+    d = Drive(profile, pos=(2.0, 1.0), yaw=0.0, mission={"loop_overlap_m": 0.0, **mission})
+    d.to_traversal()
+    p0 = d.fsm.first_contact_xy.copy()
+    path = [(p0 + [0.0, 0.006 * k], 0.0) for k in range(1, 201)]
+    top = p0 + [0.1, 1.2]
+    path += [(top + 0.1 * np.array([-math.cos(a), math.sin(a)]), -a)
+             for a in np.linspace(0.0, math.pi, 53)[1:]]
+    path += [(p0 + [0.2, 1.2 - 0.006 * k], -math.pi) for k in range(1, 201)]
+    outs = [d.step(f=(-1.25, 0.0), pos=q, yaw=y) for q, y in path]
+    return d, outs
+
+
+@pytest.mark.parametrize("profile", ["thesis", "snamd"])
+def test_back_at_the_first_contact_by_another_way_is_no_loop(profile):
+    """A vehicle back near its first contact point having turned its path by half a turn
+    did not go round anything (room-0000: back up a V corner's other wall after two
+    recoveries, 17 % of the room mapped): no closure, whatever the distance and travel.
+    The same path with the turn requirement off closes (0.2 m from the first contact, the
+    tolerance widened to take it)."""
+    d, outs = _out_and_back(profile, loop_tolerance_m=0.25)
+    assert all(o.state != State.DONE for o in outs)
+    assert d.fsm.travel_m > d.cfg.mission.loop_min_travel_m
+    assert abs(d.fsm.winding.total_rad) == pytest.approx(math.pi, abs=0.35)
+    _, outs = _out_and_back(profile, loop_tolerance_m=0.25, loop_min_turn_deg=0.0)
+    assert outs[-1].end_reason == EndReason.LOOP_CLOSED
 
 
 def test_thesis_stops_by_the_same_loop_closure_rule():

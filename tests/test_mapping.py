@@ -553,3 +553,92 @@ def test_a_concave_corner_leaves_the_old_walls_points_out_of_the_new_face():
     pts = np.vstack(out + [m.flush()])
     d = np.minimum(np.abs(pts[:, 0] - x_a), np.abs(pts[:, 1] - y_b))
     assert np.all(d <= 0.005)
+
+
+def _two_guard_contact(y_w: float, x_wall: float, other: int, other_x_wall: float,
+                       trail_touching: bool, face_id: int = 1) -> dict:
+    """Yaw 0, sliding along +Y with a wall on +X: the front-right guard (3, trailing) on
+    the wall at ``x_wall`` when ``trail_touching``, and guard ``other`` always touching a
+    wall at ``other_x_wall`` (its rim's x), the vehicle at ``y_w``."""
+    g = GEOM
+    c = g.guard_centres_body_m()
+    pos = np.array([x_wall - (c[3, 0] + g.guard_radius_m), y_w, 0.7])
+    gf, gn = np.zeros((4, 2)), np.zeros((4, 2))
+    side = 1.0 if other_x_wall > pos[0] else -1.0
+    gf[other], gn[other] = (-1.2 * side, 0.0), (-side, 0.0)
+    if trail_touching:
+        gf[3], gn[3] = (-0.4, 0.0), (-1.0, 0.0)
+    return dict(pos_enu_m=pos, yaw_rad=0.0, f_body_n=gf.sum(axis=0), guard_f_body_n=gf,
+                bend_rad=None, contact_normal_body=AXES["+X"], corner=False,
+                prev_contact_normal_body=None, move_dir_body=AXES["+Y"], face_id=face_id,
+                guard_normal_body=gn)
+
+
+@pytest.mark.parametrize("same_wall", [True, False])
+def test_a_guard_behind_one_touching_the_same_line_is_not_a_roll_off(same_wall):
+    """After a concave corner the new face's trailing guard carries a light share and
+    touches only now and then, with breaks longer than BREAK_M. While the leading guard
+    touches the same line further on, the face goes on past the trailing guard's
+    samples: they are wall, and kept (room-0020: 17-22 cm after every corner were lost).
+    A guard touching the opposite wall of a corridor vouches for nothing: the trailing
+    guard's lone samples are dropped as before."""
+    g = GEOM
+    c = g.guard_centres_body_m()
+    x_wall = 1.0
+    if same_wall:
+        other, other_x = 0, x_wall                              # the front-left guard
+    else:
+        other = 1                                               # the rear-left guard
+        other_x = x_wall - (c[3, 0] + g.guard_radius_m) + c[1, 0] - g.guard_radius_m
+    m = ContactMapper(GEOM, MappingConfig())
+    ys = np.arange(0.0, 0.6, 0.002)
+    out = [m.update(**_two_guard_contact(y, x_wall, other, other_x, k % 20 == 0))
+           for k, y in enumerate(ys)]
+    pts = np.vstack(out + [m.flush()])
+    trail_only = (pts[:, 1] < ys[0] + c[0, 1] - 0.01) & (np.abs(pts[:, 0] - x_wall) < 1e-6)
+    touched = len(ys[::20])
+    lone = int(np.sum(ys[::20] + c[3, 1] < ys[0] + c[0, 1] - 0.01))   # before the lead's
+    if same_wall:
+        assert trail_only.sum() == lone > 0
+        assert np.all(np.abs(pts[:, 0] - x_wall) < 1e-9)
+    else:
+        assert trail_only.sum() == 0
+    assert touched > lone
+
+
+def _pillar_feed(m: ContactMapper, centre, radius: float, n_ticks: int = 400) -> np.ndarray:
+    """Clockwise round a pillar, both front guards on it, the body's +X at its centre:
+    the arm model's normal is the body's -X for both, each guard's true one 23 deg off."""
+    g = GEOM
+    cb = g.guard_centres_body_m()
+    rim = radius + g.guard_radius_m
+    dist = cb[0, 0] + math.sqrt(rim ** 2 - cb[0, 1] ** 2)     # CG to the pillar's centre
+    out = []
+    for k in range(n_ticks):
+        yaw = -0.004 * k                                      # 0.2 rad/s at 50 Hz
+        pos = np.asarray(centre) - dist * np.array([math.cos(yaw), math.sin(yaw)])
+        gf, gn = np.zeros((4, 2)), np.zeros((4, 2))
+        gf[[0, 3]] = (-0.7, 0.0)
+        gn[[0, 3]] = (-1.0, 0.0)
+        out.append(m.update(pos_enu_m=np.array([*pos, 0.7]), yaw_rad=yaw,
+                            f_body_n=gf.sum(axis=0), guard_f_body_n=gf, bend_rad=None,
+                            contact_normal_body=AXES["+X"], corner=False,
+                            prev_contact_normal_body=None, move_dir_body=AXES["+Y"],
+                            face_id=1, guard_normal_body=gn))
+    out.append(m.flush())
+    return np.vstack(out)
+
+
+def test_on_a_pillar_each_guard_is_mapped_along_its_own_normal(monkeypatch):
+    """Two guards on a pillar of r = 0.25 m touch it 23 deg off the body axis the arm
+    model takes for their normal: there, the rim points lie 7 mm outside the pillar.
+    Square to each guard centre's own path they lie on it."""
+    centre, radius = np.array([1.0, -0.5]), 0.25
+    pts = _pillar_feed(ContactMapper(GEOM, MappingConfig()), centre, radius)
+    err = np.abs(np.linalg.norm(pts[:, :2] - centre, axis=1) - radius)
+    assert len(pts) > 30                      # 0.4 m of the rim, one a cm
+    assert err.mean() < 0.001 and np.percentile(err, 95) < 0.002
+    monkeypatch.setattr(ContactMapper, "PATH_NORMAL_MIN_DEG", 90.0)   # the axis alone
+    axis = _pillar_feed(ContactMapper(GEOM, MappingConfig()), centre, radius)
+    err_axis = np.abs(np.linalg.norm(axis[:, :2] - centre, axis=1) - radius)
+    assert err_axis.mean() > 0.005
