@@ -1369,18 +1369,21 @@ def _out_and_back(profile: str, **mission) -> tuple[Drive, list]:
     return d, outs
 
 
-@pytest.mark.parametrize("profile", ["thesis", "snamd"])
-def test_back_at_the_first_contact_by_another_way_is_no_loop(profile):
+def test_back_at_the_first_contact_by_another_way_is_no_loop():
     """A vehicle back near its first contact point having turned its path by half a turn
     did not go round anything (room-0000: back up a V corner's other wall after two
     recoveries, 17 % of the room mapped): no closure, whatever the distance and travel.
     The same path with the turn requirement off closes (0.2 m from the first contact, the
     tolerance widened to take it)."""
-    d, outs = _out_and_back(profile, loop_tolerance_m=0.25)
+    d, outs = _out_and_back("snamd", loop_tolerance_m=0.25)
     assert all(o.state != State.DONE for o in outs)
     assert d.fsm.travel_m > d.cfg.mission.loop_min_travel_m
     assert abs(d.fsm.winding.total_rad) == pytest.approx(math.pi, abs=0.35)
-    _, outs = _out_and_back(profile, loop_tolerance_m=0.25, loop_min_turn_deg=0.0)
+    _, outs = _out_and_back("snamd", loop_tolerance_m=0.25, loop_min_turn_deg=0.0)
+    assert outs[-1].end_reason == EndReason.LOOP_CLOSED
+    # the thesis' rule is "upon reaching back to the initial point of contact": its
+    # profile asks for no turn (snamd/profiles/thesis.yaml)
+    _, outs = _out_and_back("thesis", loop_tolerance_m=0.25)
     assert outs[-1].end_reason == EndReason.LOOP_CLOSED
 
 

@@ -23,5 +23,7 @@ mission:
   loop_closure_enabled: true
   loop_overlap_m: 0.0                # and ended there (snamd goes on 0.5 m, mapping the
   #                                    first face, touched before the mapping settled)
+  loop_min_turn_deg: 0.0             # "reaching back" is all the thesis asks (snamd also
+  #                                    wants the path turned 200 deg: snamd/winding.py)
 mapping:
   mapper: block                      # Algorithm 4
