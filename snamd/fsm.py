@@ -96,9 +96,9 @@ The ``snamd`` profile keeps those states and adds:
   ``loop_min_extent_m`` from it (2 m of pivots and recoveries round the first contact in
   an acute corner of a room once closed a "loop" with no map) -> Done (loop closed),
   after ``loop_overlap_m`` more in contact (0.5 m; the thesis profile 0): the first face
-  is touched before the mapping
-  settles (an oblique first contact, the vehicle still conforming), and without the
-  overlap it is left out of the map (generated worlds, 100 flights: 71 -> 75 succeeded,
+  is touched before the mapping settles (an oblique first contact, the vehicle still
+  conforming), and without the overlap it is left out of the map (generated worlds, 100
+  flights: 71 -> 75 succeeded,
   round outlines 16 -> 18 of 20);
 * explicit end reasons (loop closed, max time, stuck gave up, fault, stopped).
 

@@ -25,7 +25,7 @@ from typing import NamedTuple, Protocol
 import numpy as np
 
 from .config_schema import MappingConfig
-from .frames import angle_diff
+from .frames import angle_diff, rot_body_to_world
 from .geometry import RunningLine
 from .vehicle import VehicleGeometry
 
@@ -177,6 +177,8 @@ class ContactMapper:
         self._off_xy: dict[int, np.ndarray] = {}    # where a pending guard let go
         self._trace: dict[int, list[np.ndarray]] = {}   # a touching guard's centre path
         self._slot_fam = 0                        # see _slot_key
+        self._cos_min = math.cos(math.radians(self.PATH_NORMAL_MIN_DEG))   # _chord_normal
+        self._cos_max = math.cos(math.radians(self.PATH_NORMAL_MAX_DEG))
         # current face: its direction, its points (for its line), and held points
         self._lam_w: np.ndarray | None = None
         self._face_pts: list[np.ndarray] = []
@@ -293,8 +295,10 @@ class ContactMapper:
     def _path_normal_points(self, idx: np.ndarray, w: np.ndarray, pos: np.ndarray,
                             yaw_rad: float, bend_rad: np.ndarray | None,
                             guard_f_body_n: np.ndarray,
-                            guard_normal_body: np.ndarray | None) -> np.ndarray:
-        """The touching guards' points, each put where its *own* surface normal meets its
+                            guard_normal_body: np.ndarray | None
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(points, guard centres, arm-model normals (world), own-normal flags) of the
+        touching guards: each point put where its *own* surface normal meets its
         rim when that is known better than the arm model's.
 
         The arm model's normal is a body axis (snamd/wrench.py: exact on a wall the body
@@ -320,12 +324,12 @@ class ContactMapper:
             return w, w, dw, own
         bends = None if bend_rad is None else np.where(np.isfinite(bend_rad), bend_rad, 0.0)
         cw = _to_world(pos, yaw_rad, self.geom.guard_centres_body_m(bends)[idx])
-        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        rot = rot_body_to_world(yaw_rad)
         out = w.copy()
         for k, g in enumerate(int(i) for i in idx):
             d_b = guard_normal_body[g] if guard_normal_body is not None else \
                 guard_f_body_n[g] / max(float(np.linalg.norm(guard_f_body_n[g])), 1e-12)
-            dw[k] = (c * d_b[0] - s * d_b[1], s * d_b[0] + c * d_b[1])
+            dw[k] = rot @ d_b
             tr = self._trace.setdefault(g, [])
             tr.append(cw[k, :2].copy())
             if len(tr) > self.PATH_TRACE_MAX:
@@ -356,9 +360,7 @@ class ContactMapper:
         cos_nd = float(n @ d_w)
         if cos_nd < 0.0:
             n, cos_nd = -n, -cos_nd
-        lo = math.cos(math.radians(self.PATH_NORMAL_MIN_DEG))
-        hi = math.cos(math.radians(self.PATH_NORMAL_MAX_DEG))
-        return n if hi <= cos_nd <= lo else None
+        return n if self._cos_max <= cos_nd <= self._cos_min else None
 
     def _own_normal_point(self, smp: _Sample, c_now: np.ndarray) -> np.ndarray:
         """A sample confirmed by its own guard, ``CONFIRM_M`` on: one put along the body
@@ -431,10 +433,7 @@ class ContactMapper:
         strips cross the curve where the guards are. (A place two guards pass in two
         families is two slots; the world grid keeps one of their means.)"""
         fam = self._slot_fam
-        a = math.radians(fam * self.SLOT_TURN_DEG)
-        c, s = math.cos(a), math.sin(a)
-        lam = self._lam_w
-        ref = np.array([c * lam[0] - s * lam[1], s * lam[0] + c * lam[1]])
+        ref = rot_body_to_world(math.radians(fam * self.SLOT_TURN_DEG)) @ self._lam_w
         return (self._face, fam, int(math.floor(float(p[:2] @ ref) / grid)))
 
     def _add_to_face(self, confirmed: list[np.ndarray], out: list[np.ndarray]) -> None:
