@@ -126,7 +126,8 @@ class Core:
         out = self.fsm.step(FsmInput(t_s, dt, pos[:2], yaw, yaw_rate_f, f_filt, guards,
                                      None if arm_f is None else arm_f.bend_rad,
                                      None if guards is None else arm_f.guard_normal_body,
-                                     ringing))
+                                     ringing,
+                                     None if guards is None else arm_f.guard_f_body_n))
         events += out.events      # typed by the state machine itself (MissionEvent)
 
         # mapping hysteresis (lab code: on above f_map, off when both components < f_map_stop)

@@ -58,7 +58,12 @@ The ``snamd`` profile keeps those states and adds:
 * a held yaw in Traversal after the settle time (turned only by the wall's direction as
   measured from the path, and once, by more than a path span would turn it, squared to the
   face line fitted to the touching guards' centres, when that is a line), so a single
-  guard's moment does not spin the vehicle;
+  guard's moment does not spin the vehicle; and turned by up to ``BAL_MAX_DEG`` to load a
+  trailing guard the leading one leaves light (``_balance_guards``);
+* squaring (axis normal): a face touched far off its C_n axis (a vertex head-on, a wall
+  41 deg off the heading, an obtuse concave corner's new wall) is measured by the push's
+  direction; more than ``SQUARE_DEG`` off, the vehicle stops, turns its body square to it
+  and starts the face again (``_square_check``);
 * pivoting on outer corners: the leading guard leaves the face at its end, the vehicle
   slides on with a light touch until the trailing guard leaves it too (contact lost), then
   Tactile Turning turns clockwise at psi_dot_c about the edge (the face line one guard
@@ -173,6 +178,7 @@ class FsmInput:
     bend_rad: np.ndarray | None = None        # per arm, minus neutral (NaN: missing)
     guard_normal_body: np.ndarray | None = None   # per guard, the side pushing it (arm model)
     arms_ringing: bool = False    # the arms swing after a yaw snap (wrench.ArmRinging)
+    guard_f_body_n: np.ndarray | None = None   # per guard, its contact force (arm model)
 
 
 @dataclass
@@ -252,6 +258,7 @@ class SnamFsm:
         self._pivot_rb = np.zeros(2)
         self._pivot_guard = 0
         self._yaw_target = 0.0
+        self._bal_rad = 0.0
         self._path_frame = (np.array([0.0, 1.0]), np.array([1.0, 0.0]))
         self._yaw_int = 0.0
         # progress, recover, loop closure
@@ -885,6 +892,8 @@ class SnamFsm:
             self.last_contact_xy = pos.copy()
             self.last_contact_cn_w = rot @ self.cn_b
         settled = inp.t_s - self.t_state >= th.contact_settle_s
+        if not self.thesis_turning and not self.continuous:
+            self._square_check(inp, f, f_n, pos, rot)
         if self.thesis_turning:
             if abs(inp.yaw_rate_rad_s) > th.yaw_rate_turn_rad_s:
                 self._start_thesis_turn(inp, pos, rot, events)
@@ -901,6 +910,10 @@ class SnamFsm:
             # leading one for 0.12 s out beyond the end - "back on the face" - and the
             # pivot went 0.45 m out into free air, twice
             ringing = inp.arms_ringing
+            if gc is not None and self._square_sp is not None:
+                # squaring turns the guards about the centre: their touches then say
+                # nothing of the face's end (the face starts again when it is done)
+                self._lead_touched, self._lead_lost_s, self._twist_s = False, 0.0, 0.0
             if gc is not None:
                 self._lead_on_s = self._lead_on_s + inp.dt_s if gc[lead] else 0.0
                 if gc[lead]:
@@ -985,16 +998,94 @@ class SnamFsm:
         elif self._face_frame is not None and not self._past_end and self._face_followed(pos):
             # a face followed this far is one to come back to after a recovery
             self.good_cn_world, self.good_lam_world = self._face_frame
-        adv = self._lambda_advance(self.ctl.traverse_speed_m_s, inp.dt_s, pos, rot)
+        squaring = self._square_sp is not None
+        adv = 0.0 if squaring else \
+            self._lambda_advance(self.ctl.traverse_speed_m_s, inp.dt_s, pos, rot)
         f_des = self.PAST_END_F_N if self._past_end else th.f_des_n
-        self._contact_setpoint(pos, rot, f, adv, inp.dt_s, self.ctl.traverse_speed_m_s, f_des)
-        if self.thesis_turning or not settled:
+        self._contact_setpoint(pos, rot, f, adv, inp.dt_s,
+                               0.0 if squaring else self.ctl.traverse_speed_m_s, f_des)
+        if squaring:
+            self.yaw_sp = self._square_step(inp)
+        elif self.thesis_turning or not (settled or self._squared_face):
             # compliant: conform to the wall (two-point contact), also after a pivot, which
             # may end with the leading guard on the next face before the vehicle is square
             self.yaw_sp = yaw_des
             self._yaw_hold = None
         else:
             self.yaw_sp = self._aligned_yaw(inp, pos, in_contact)
+
+    def _square_check(self, inp: FsmInput, f: np.ndarray, f_n: float, pos: np.ndarray,
+                      rot: np.ndarray) -> None:
+        """snamd, axis mode: square the body to a face touched far off its C_n axis.
+
+        The axis normal is exact on a wall the body is square to; the compliant yaw
+        conforms to it after an impact within ~20 deg. Further off it can turn the wrong
+        way, and lambda then runs into the face or away from it. Measured (lock-step,
+        generated worlds): a rectangle's vertex touched head-on, the body twisted 38 deg
+        off the pushing force, lambda ran into the block, wedged 3 s, a false concave
+        corner and a pivot into free air; a room's wall touched 41 deg off the axis, the
+        leading guard never on it, its "end" read 0.9 s later, 28 % of the room unmapped.
+        The face's normal is the pressing force's direction (the expected sliding friction
+        taken out, as continuous mode measures it), averaged with time constant
+        ``SQUARE_TAU_S`` while every touching guard is pushed from the C_n side (within
+        ``SQUARE_SIDE_DEG``: in a concave corner the wall behind pushes too, and the sum
+        points between the walls). Held ``SQUARE_S`` more than ``SQUARE_DEG`` off C_n on
+        the face's first ``SQUARE_WITHIN_M``, the vehicle stops, turns the body by that angle
+        and starts the face again, once per face.
+        """
+        if self._square_sp is not None or self._squared_face or self._past_end or (
+                self._face_start_xy is not None and float(np.linalg.norm(
+                    pos - self._face_start_xy)) >= self.SQUARE_WITHIN_M):
+            return
+        gc, gn = inp.guard_contact, inp.guard_normal_body
+        one_face = gc is not None and gn is not None and bool(np.any(gc)) and all(
+            float(gn[i] @ self.cn_b) <= -self._square_side_cos
+            for i in range(len(gc)) if gc[i])
+        if not one_face or f_n < self.th.f_release_n:
+            self._square_s = 0.0
+            return
+        meas = -f
+        if self._speed_m_s > self.SLIDING_M_S:
+            meas = meas - self.cfg.wrench.contact_friction * f_n * self.lam_b
+        m_w = rot @ (meas / max(float(np.linalg.norm(meas)), 1e-9))
+        if self._square_s == 0.0:
+            self._square_w = m_w
+        else:
+            self._square_w = self._square_w + (inp.dt_s / self.SQUARE_TAU_S) * (
+                m_w - self._square_w)
+        self._square_s += inp.dt_s
+        cw, mw = rot @ self.cn_b, self._square_w
+        err = math.atan2(cw[0] * mw[1] - cw[1] * mw[0], float(cw @ mw))
+        if self._square_s >= self.SQUARE_S and abs(err) >= math.radians(self.SQUARE_DEG):
+            base = self.yaw_adm.value_unwrapped
+            self._square_target = base + angle_diff(inp.yaw_rad + err, wrap_2pi(base))
+            self._square_sp, self._square_t0 = base, inp.t_s
+
+    def _square_step(self, inp: FsmInput) -> float:
+        """The squaring turn's yaw setpoint, at ``SQUARE_RATE_RAD_S``; once the body is
+        there (or ``SQUARE_MAX_S`` on) the face starts again, squared."""
+        assert self._square_sp is not None
+        step = self.SQUARE_RATE_RAD_S * inp.dt_s
+        self._square_sp += min(max(self._square_target - self._square_sp, -step), step)
+        self.yaw_adm.offset(angle_diff(self._square_sp, self.yaw_adm.value_unwrapped))
+        sp = self._square_sp
+        there = self._square_sp == self._square_target and abs(
+            angle_diff(inp.yaw_rad, wrap_2pi(self._square_target))) <= math.radians(
+            self.SQUARE_DONE_DEG)
+        if there or inp.t_s - self._square_t0 >= self.SQUARE_MAX_S:
+            self._reset_traversal(inp.t_s)
+            self._squared_face = True
+        return sp
+
+    SQUARE_DEG = 20.0            # a face this far off the C_n axis is squared to
+    SQUARE_S = 0.3               # ... the force's direction held that long
+    SQUARE_WITHIN_M = 0.4        # ... on the face's first metres
+    SQUARE_TAU_S = 0.2
+    SQUARE_SIDE_DEG = 60.0       # a touching guard pushed from further off: another wall
+    _square_side_cos = math.cos(math.radians(SQUARE_SIDE_DEG))
+    SQUARE_RATE_RAD_S = 0.8
+    SQUARE_DONE_DEG = 4.0
+    SQUARE_MAX_S = 2.0
 
     def _face_followed(self, pos: np.ndarray) -> bool:
         """The current face has been followed at least ``GOOD_FACE_M``."""
@@ -1023,6 +1114,11 @@ class SnamFsm:
         self._hit_s = None
         self._guard_ahead_s, self._ahead_on_face = 0.0, False
         self._face_start_xy: np.ndarray | None = None
+        self._square_w = np.zeros(2)
+        self._square_s = 0.0
+        self._square_sp: float | None = None
+        self._square_target = self._square_t0 = 0.0
+        self._squared_face = False
         self.t_state = t
 
     def _guard_centre_w(self, pos: np.ndarray, rot: np.ndarray, guard: int,
@@ -1170,6 +1266,7 @@ class SnamFsm:
         if self._yaw_hold is None:
             self._yaw_hold = self.yaw_adm.value_unwrapped
             self._yaw_target = self._yaw_hold
+            self._bal_rad = 0.0
             self._fit_aligned = False
             self._yaw_int = 0.0
             self._path = []
@@ -1212,6 +1309,7 @@ class SnamFsm:
                     self._path = []
             elif in_contact and not self._past_end:    # past the end the path says nothing
                 self._path.append((float(pos @ lam_w), float(pos @ cn_w)))
+            self._balance_guards(inp)
         if len(self._path) >= self.ALIGN_MIN_SAMPLES:
             sv = np.asarray(self._path)
             span = sv[:, 0].max() - sv[:, 0].min()
@@ -1234,6 +1332,43 @@ class SnamFsm:
         self._yaw_int = min(max(self._yaw_int + self.YAW_I_PER_S * err * inp.dt_s, -lim), lim)
         return self._yaw_hold + self._yaw_int
 
+    def _balance_guards(self, inp: FsmInput) -> None:
+        """Axis mode: turn the held yaw to load a trailing guard that the face leaves light.
+
+        Two guards on a flat face share the push only with the body square to it within a
+        fraction of a degree: a guard's spring gives ~5 mm at 1.25 N and the guards are
+        0.26 m apart, so 1 deg of yaw moves one 4.5 mm off the face. The path's own
+        alignment leaves 2 deg alone (its dead band; the fit's noise). Measured (lock-step,
+        generated rooms): after a concave corner the held yaw 1.2 deg off the new wall, the
+        leading guard carried 1.0-1.4 N and the trailing one, in the corner, 0-0.3 N, under
+        the mapper's gate: the wall's first 20 cm from the corner went unmapped. While the
+        leading guard presses the face and the trailing one carries under ``BAL_RATIO`` of
+        its force, the held yaw turns the trailing guard towards the face at
+        ``BAL_RATE_DEG_S``, at most ``BAL_MAX_DEG`` on one face. Only that way: a light
+        leading guard is how a face's end begins.
+        """
+        gf, gc = inp.guard_f_body_n, inp.guard_contact
+        if gf is None or gc is None or self._past_end or inp.arms_ringing:
+            return
+        lead, trail = self._leading_guard(), self._trailing_guard()
+        f_lead = float(np.linalg.norm(gf[lead]))
+        f_trail = float(np.linalg.norm(gf[trail]))
+        if not gc[lead] or f_lead < self.th.f_release_n or f_trail >= self.BAL_RATIO * f_lead:
+            return
+        room = math.radians(self.BAL_MAX_DEG) - abs(self._bal_rad)
+        if room <= 0.0:
+            return
+        c = self.geom.guard_centres_body_m()[trail]
+        # a turn by +d moves the trailing guard's centre by d * (-c_y, c_x): towards C_n if
+        # that has a positive component along it
+        sign = 1.0 if float(np.array([-c[1], c[0]]) @ self.cn_b) > 0.0 else -1.0
+        step = min(math.radians(self.BAL_RATE_DEG_S) * inp.dt_s, room)
+        self._bal_rad += sign * step
+        self._yaw_target += sign * step
+
+    BAL_RATIO = 0.3                # a trailing guard lighter than this share of the lead's
+    BAL_RATE_DEG_S = 1.0
+    BAL_MAX_DEG = 3.0              # the most one face's balancing turns the held yaw
     YAW_I_PER_S = 0.7
     YAW_I_MAX_DEG = 15.0           # the yaw integral's clamp
     ALIGN_MIN_SAMPLES = 10         # path samples before a slope is fitted

@@ -61,7 +61,7 @@ class Drive:
 
     def step(self, f=(0.0, 0.0), yaw_rate: float = 0.0, gc=None, pos=None,
              yaw: float | None = None, bend=None, normals=None,
-             ringing: bool = False) -> FsmOutput:
+             ringing: bool = False, gf=None) -> FsmOutput:
         if pos is not None:
             self.pos = np.asarray(pos, float)
         if yaw is not None:
@@ -69,7 +69,8 @@ class Drive:
         self.out = self.fsm.step(FsmInput(
             self.t, DT, self.pos.copy(), self.yaw, yaw_rate, np.asarray(f, float),
             None if gc is None else np.asarray(gc, bool), bend,
-            None if normals is None else np.asarray(normals, float), ringing))
+            None if normals is None else np.asarray(normals, float), ringing,
+            None if gf is None else np.asarray(gf, float)))
         self.k += 1
         return self.out
 
@@ -1616,3 +1617,92 @@ def test_thesis_state_machine_ignores_f_release():
             == c.setpoint_xy_m.tobytes()
         assert a.yaw_sp_rad == b.yaw_sp_rad == c.yaw_sp_rad
         assert a.contact_normal == b.contact_normal == c.contact_normal
+
+
+# --------------------------------------------------------------------------- snamd: squaring
+
+FRONT_PUSHED = np.array([[-1.0, 0.0], [0.0, 0.0], [0.0, 0.0], [-1.0, 0.0]])   # from +X
+
+
+def squaring_run(profile: str, off_deg: float, normals=FRONT_PUSHED, seconds: float = 3.0,
+                 f_n: float = 1.25) -> tuple[Drive, list[FsmOutput]]:
+    """Wedged (not moving) against a face whose inward normal is the +X axis turned by
+    ``off_deg``: the push is fixed in the world and the vehicle tracks its yaw setpoint."""
+    yaw0 = 0.4
+    d = Drive(profile, pos=(1.0, 2.0), yaw=yaw0, mission={"stuck_time_s": 600.0})
+    d.to_traversal(gc=FRONT)
+    a = math.radians(off_deg)
+    push_w = -f_n * (rot_body_to_world(yaw0) @ np.array([math.cos(a), math.sin(a)]))
+    outs = []
+    for _ in range(int(round(seconds / DT))):
+        yaw = float(d.out.yaw_sp_rad)
+        f_b = rot_body_to_world(yaw).T @ push_w
+        outs.append(d.step(f=f_b, gc=FRONT, normals=normals, yaw=yaw))
+        assert outs[-1].state == State.TACTILE_TRAVERSAL
+    return d, outs
+
+
+@pytest.mark.parametrize("off_deg", [35.0, -30.0])
+def test_snamd_squares_the_body_to_a_face_far_off_its_axis(off_deg):
+    """Pressed 30-35 deg off the +X axis, held: the vehicle stops sliding, turns its body
+    until +X points along the measured push (the face's normal), and starts the face
+    again (a new face id) squared to it; the held yaw stays there."""
+    yaw0 = 0.4
+    d, outs = squaring_run("snamd", off_deg)
+    face0 = outs[0].face_id
+    target = yaw0 + math.radians(off_deg)
+    # it starts within SQUARE_S (+ the filter's settling) and turns at SQUARE_RATE_RAD_S
+    k0 = next(k for k, o in enumerate(outs) if abs(angle_diff(o.yaw_sp_rad, yaw0)) > 0.02)
+    assert k0 * DT <= SnamFsm.SQUARE_S + 0.3
+    # while it turns, nothing moves the setpoint along lambda (the face is not followed)
+    turning = [o for o in outs[k0:] if abs(angle_diff(o.yaw_sp_rad, target)) > 0.05]
+    assert turning
+    for o in turning:
+        lam_w = rot_body_to_world(o.yaw_sp_rad) @ AXES["+Y"]
+        assert abs(float((o.setpoint_xy_m - d.pos) @ lam_w)) < 0.01
+    # squared: a new face, and the yaw held at the face's normal from there on
+    assert outs[-1].face_id == face0 + 1
+    assert angle_diff(outs[-1].yaw_sp_rad, target) == pytest.approx(0.0, abs=math.radians(2))
+    assert all(abs(angle_diff(o.yaw_sp_rad, target)) < math.radians(2)
+               for o in outs[-20:])
+
+
+def test_snamd_does_not_square_a_small_offset_or_a_corner_or_the_thesis():
+    yaw0 = 0.4
+    # 12 deg off: left to the held yaw's own alignment (no new face, yaw stays near)
+    d, outs = squaring_run("snamd", 12.0)
+    assert outs[-1].face_id == outs[0].face_id
+    # a guard pushed from the side (a second wall: a concave corner's) is no one face
+    corner = FRONT_PUSHED.copy()
+    corner[FL] = (0.0, -1.0)
+    d, outs = squaring_run("snamd", 35.0, normals=corner)
+    assert outs[-1].face_id == outs[0].face_id
+    assert abs(angle_diff(outs[-1].yaw_sp_rad, yaw0)) < math.radians(20)
+    # the thesis' traversal has no squaring (its compliant yaw is the baseline)
+    d, outs = squaring_run("thesis", 35.0)
+    assert outs[-1].face_id == outs[0].face_id
+
+
+def balance_run(f_lead: float, f_trail: float, seconds: float = 5.0) -> float:
+    """Settled on a face (C_n = +X, lambda = +Y: front-left leads, front-right trails)
+    with the guards' forces as given; returns the held yaw target's turn."""
+    yaw0 = 0.4
+    d = Drive("snamd", yaw=yaw0, mission={"stuck_time_s": 600.0})
+    d.to_traversal(gc=FRONT)
+    gf = np.zeros((4, 2))
+    gf[FL], gf[FR] = (-f_lead, 0.0), (-f_trail, 0.0)
+    for _ in range(int(round(seconds / DT))):
+        out = d.step(f=(-(f_lead + f_trail), 0.0), gc=FRONT, normals=FRONT_PUSHED, gf=gf)
+        assert out.state == State.TACTILE_TRAVERSAL
+    return angle_diff(wrap_2pi(d.fsm._yaw_target), yaw0)
+
+
+def test_snamd_a_light_trailing_guard_is_loaded_by_a_small_turn():
+    """The leading guard 1.2 N, the trailing 0.1 N: the held yaw turns counter-clockwise
+    (the front-right guard towards the wall on +X) by BAL_MAX_DEG at most; shared, or
+    the leading guard the light one (a face's end begins so), it does not turn."""
+    turned = balance_run(1.2, 0.1)
+    assert turned == pytest.approx(math.radians(SnamFsm.BAL_MAX_DEG), abs=1e-6)
+    assert balance_run(1.2, 0.1, seconds=2.0) < math.radians(SnamFsm.BAL_MAX_DEG)
+    assert balance_run(0.7, 0.6) == pytest.approx(0.0, abs=1e-9)
+    assert balance_run(0.1, 1.2) == pytest.approx(0.0, abs=1e-9)
