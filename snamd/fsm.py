@@ -59,7 +59,8 @@ The ``snamd`` profile keeps those states and adds:
   measured from the path, and once, by more than a path span would turn it, squared to the
   face line fitted to the touching guards' centres, when that is a line), so a single
   guard's moment does not spin the vehicle; and turned by up to ``BAL_MAX_DEG`` to load a
-  trailing guard the leading one leaves light (``_balance_guards``);
+  trailing guard the leading one leaves light (``_balance_guards``; after a concave corner
+  up to ``BAL_CONCAVE_MAX_DEG``, from the switch on);
 * squaring (axis normal): a face touched far off its C_n axis (a vertex head-on, a wall
   41 deg off the heading, an obtuse concave corner's new wall) is measured by the push's
   direction; more than ``SQUARE_DEG`` off, the vehicle stops, turns its body square to it
@@ -880,6 +881,7 @@ class SnamFsm:
             self._set_normal(new_cn, None if not self.continuous else self.lam_b)
             self._reset_traversal(inp.t_s)
             self._bumpless(pos, rot)
+            self._concave_face = True
         f_n = -float(f @ self.cn_b)
         in_contact = f_n >= th.f_release_n
         self.lost_s = 0.0 if in_contact else self.lost_s + inp.dt_s
@@ -1011,6 +1013,8 @@ class SnamFsm:
             # may end with the leading guard on the next face before the vehicle is square
             self.yaw_sp = yaw_des
             self._yaw_hold = None
+            if self._concave_face and not self.continuous:
+                self.yaw_adm.offset(self._balance_guards(inp))
         else:
             self.yaw_sp = self._aligned_yaw(inp, pos, in_contact)
 
@@ -1119,6 +1123,8 @@ class SnamFsm:
         self._square_sp: float | None = None
         self._square_target = self._square_t0 = 0.0
         self._squared_face = False
+        self._concave_face = False
+        self._bal_rad = 0.0
         self.t_state = t
 
     def _guard_centre_w(self, pos: np.ndarray, rot: np.ndarray, guard: int,
@@ -1266,7 +1272,6 @@ class SnamFsm:
         if self._yaw_hold is None:
             self._yaw_hold = self.yaw_adm.value_unwrapped
             self._yaw_target = self._yaw_hold
-            self._bal_rad = 0.0
             self._fit_aligned = False
             self._yaw_int = 0.0
             self._path = []
@@ -1309,7 +1314,7 @@ class SnamFsm:
                     self._path = []
             elif in_contact and not self._past_end:    # past the end the path says nothing
                 self._path.append((float(pos @ lam_w), float(pos @ cn_w)))
-            self._balance_guards(inp)
+            self._yaw_target += self._balance_guards(inp)
         if len(self._path) >= self.ALIGN_MIN_SAMPLES:
             sv = np.asarray(self._path)
             span = sv[:, 0].max() - sv[:, 0].min()
@@ -1332,7 +1337,7 @@ class SnamFsm:
         self._yaw_int = min(max(self._yaw_int + self.YAW_I_PER_S * err * inp.dt_s, -lim), lim)
         return self._yaw_hold + self._yaw_int
 
-    def _balance_guards(self, inp: FsmInput) -> None:
+    def _balance_guards(self, inp: FsmInput) -> float:
         """Axis mode: turn the held yaw to load a trailing guard that the face leaves light.
 
         Two guards on a flat face share the push only with the body square to it within a
@@ -1345,30 +1350,43 @@ class SnamFsm:
         leading guard presses the face and the trailing one carries under ``BAL_RATIO`` of
         its force, the held yaw turns the trailing guard towards the face at
         ``BAL_RATE_DEG_S``, at most ``BAL_MAX_DEG`` on one face. Only that way: a light
-        leading guard is how a face's end begins.
+        leading guard is how a face's end begins. On a face begun at a concave corner,
+        from the switch on (the compliant yaw's state is turned while it settles), at
+        ``BAL_CONCAVE_RATE_DEG_S`` up to ``BAL_CONCAVE_MAX_DEG``: at an acute corner (a
+        109 deg turn) the 90 deg axis switch leaves the body 19 deg off the new wall,
+        under the squaring's threshold, and the trailing guard off it while the compliant
+        yaw conformed by 11 deg in 1 s (rooms: 20 cm unmapped 16 cm from the corner). Not
+        elsewhere: on a convex curve the trailing guard is light because the surface turns
+        away behind it, and loading it turns lambda off the curve ahead.
+        Returns the turn to make this tick [rad].
         """
         gf, gc = inp.guard_f_body_n, inp.guard_contact
         if gf is None or gc is None or self._past_end or inp.arms_ringing:
-            return
+            return 0.0
         lead, trail = self._leading_guard(), self._trailing_guard()
         f_lead = float(np.linalg.norm(gf[lead]))
         f_trail = float(np.linalg.norm(gf[trail]))
         if not gc[lead] or f_lead < self.th.f_release_n or f_trail >= self.BAL_RATIO * f_lead:
-            return
-        room = math.radians(self.BAL_MAX_DEG) - abs(self._bal_rad)
+            return 0.0
+        concave = self._concave_face
+        room = math.radians(self.BAL_CONCAVE_MAX_DEG if concave else self.BAL_MAX_DEG) \
+            - abs(self._bal_rad)
         if room <= 0.0:
-            return
+            return 0.0
         c = self.geom.guard_centres_body_m()[trail]
         # a turn by +d moves the trailing guard's centre by d * (-c_y, c_x): towards C_n if
         # that has a positive component along it
         sign = 1.0 if float(np.array([-c[1], c[0]]) @ self.cn_b) > 0.0 else -1.0
-        step = min(math.radians(self.BAL_RATE_DEG_S) * inp.dt_s, room)
+        rate = self.BAL_CONCAVE_RATE_DEG_S if concave else self.BAL_RATE_DEG_S
+        step = min(math.radians(rate) * inp.dt_s, room)
         self._bal_rad += sign * step
-        self._yaw_target += sign * step
+        return sign * step
 
     BAL_RATIO = 0.3                # a trailing guard lighter than this share of the lead's
     BAL_RATE_DEG_S = 1.0
     BAL_MAX_DEG = 3.0              # the most one face's balancing turns the held yaw
+    BAL_CONCAVE_MAX_DEG = 20.0     # ... on a face begun at a concave corner
+    BAL_CONCAVE_RATE_DEG_S = 5.0
     YAW_I_PER_S = 0.7
     YAW_I_MAX_DEG = 15.0           # the yaw integral's clamp
     ALIGN_MIN_SAMPLES = 10         # path samples before a slope is fitted

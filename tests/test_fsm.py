@@ -1706,3 +1706,34 @@ def test_snamd_a_light_trailing_guard_is_loaded_by_a_small_turn():
     assert balance_run(1.2, 0.1, seconds=2.0) < math.radians(SnamFsm.BAL_MAX_DEG)
     assert balance_run(0.7, 0.6) == pytest.approx(0.0, abs=1e-9)
     assert balance_run(0.1, 1.2) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_snamd_after_a_concave_corner_a_light_trailing_guard_turns_the_settling_yaw():
+    """On a face begun at a concave corner the trailing guard is loaded from the switch
+    on, while the yaw still settles, at BAL_CONCAVE_RATE_DEG_S up to BAL_CONCAVE_MAX_DEG
+    (an acute corner leaves the body ~19 deg off the new wall)."""
+    yaw0 = 0.9
+    d = Drive("snamd", yaw=yaw0, mission={"stuck_time_s": 600.0})
+    d.to_traversal(gc=FRONT)
+    for _ in range(10):
+        d.step(f=(-1.6, 0.0), gc=FRONT, normals=FRONT_PUSHED)
+    out = d.step(f=(-1.2, -1.8))
+    assert out.contact_normal == "+Y" and out.move_dir == "-X"
+    lead, trail = d.fsm._leading_guard(), d.fsm._trailing_guard()
+    assert (lead, trail) == (RL, FL)
+    gf = np.zeros((4, 2))
+    gf[lead] = (0.0, -1.2)                   # the new wall (+Y) on the leading guard only
+    gc = [False] * 4
+    gc[lead] = True
+    for _ in range(int(round(0.9 / DT))):    # within the settle time: compliant yaw
+        out = d.step(f=(0.0, -1.2), gc=gc, normals=[[0.0, -1.0]] * 4, gf=gf,
+                     yaw=float(d.out.yaw_sp_rad))
+    turned = angle_diff(out.yaw_sp_rad, yaw0)
+    # the front-left guard (trailing) turns towards the wall on +Y: counter-clockwise, at
+    # the concave rate (the vehicle tracks its setpoint)
+    assert turned == pytest.approx(0.9 * math.radians(SnamFsm.BAL_CONCAVE_RATE_DEG_S), rel=0.2)
+    for _ in range(int(round(6.0 / DT))):
+        out = d.step(f=(0.0, -1.2), gc=gc, normals=[[0.0, -1.0]] * 4, gf=gf,
+                     yaw=float(d.out.yaw_sp_rad))
+    assert abs(angle_diff(wrap_2pi(d.fsm._yaw_target), yaw0)) == pytest.approx(
+        math.radians(SnamFsm.BAL_CONCAVE_MAX_DEG), abs=math.radians(1.0))
