@@ -372,10 +372,7 @@ class SnamFsm:
         # moment twists the vehicle and the force turns with the twist, not with the wall
         curve = self._on_curve()
         if settled and f_n >= self.th.f_release_n and (curve or not self._past_end):
-            meas = -f
-            if self._speed_m_s > self.SLIDING_M_S:
-                meas = meas - self.cfg.wrench.contact_friction * f_n * self.lam_b
-            m_w = rot @ meas
+            m_w = rot @ self._pushed_normal_b(f, f_n)
             cw = self._cn_w
             ang = math.atan2(cw[0] * m_w[1] - cw[1] * m_w[0], float(cw @ m_w))
             lim = self.NORMAL_RATE_RAD_S * dt
@@ -395,6 +392,15 @@ class SnamFsm:
             self.face_id += 1
             self._face_lam_w = lam_w
             self._face_frame, self._face_n = None, None
+
+    def _pushed_normal_b(self, f: np.ndarray, f_n: float) -> np.ndarray:
+        """The face's inward normal from the push, body frame, not normalised: the
+        obstacle pushes with ``-N C_n - mu N lambda`` while the vehicle slides along
+        lambda, so ``C_n ~ -f - mu N lambda`` (``mu`` = ``wrench.contact_friction``)."""
+        meas = -f
+        if self._speed_m_s > self.SLIDING_M_S:
+            meas = meas - self.cfg.wrench.contact_friction * f_n * self.lam_b
+        return meas
 
     def _guard_touch(self, inp: FsmInput, f: np.ndarray) -> str | None:
         """Continuous mode: a first contact from the arm springs, the contact sensor of
@@ -1048,9 +1054,7 @@ class SnamFsm:
         if not one_face or f_n < self.th.f_release_n:
             self._square_s = 0.0
             return
-        meas = -f
-        if self._speed_m_s > self.SLIDING_M_S:
-            meas = meas - self.cfg.wrench.contact_friction * f_n * self.lam_b
+        meas = self._pushed_normal_b(f, f_n)
         m_w = rot @ (meas / max(float(np.linalg.norm(meas)), 1e-9))
         if self._square_s == 0.0:
             self._square_w = m_w
