@@ -145,6 +145,12 @@ def angle_diff(a: Any, b: Any) -> Any:
     return wrap_pi(np.subtract(a, b))
 
 
+def angle_between(u: np.ndarray, v: np.ndarray) -> float:
+    """Signed rotation from planar vector ``u`` to ``v`` (counter-clockwise positive), in
+    [-pi, pi]; neither needs to be a unit vector."""
+    return math.atan2(u[0] * v[1] - u[1] * v[0], float(u @ v))
+
+
 # --------------------------------------------------------------------------- quaternions
 
 

@@ -136,7 +136,7 @@ import numpy as np
 
 from .config_schema import SnamConfig
 from .control import ContactAdmittance, YawAdmittance, frontier_bound
-from .frames import angle_diff, rot_body_to_world, wrap_2pi
+from .frames import angle_between, angle_diff, rot_body_to_world, wrap_2pi
 from .fsm_table import Event, next_state
 from .geometry import RunningLine
 from .types import EndReason, EventKind, MissionEvent, State
@@ -259,7 +259,6 @@ class SnamFsm:
         self._pivot_rb = np.zeros(2)
         self._pivot_guard = 0
         self._yaw_target = 0.0
-        self._bal_rad = 0.0
         self._path_frame = (np.array([0.0, 1.0]), np.array([1.0, 0.0]))
         self._yaw_int = 0.0
         # progress, recover, loop closure
@@ -374,7 +373,7 @@ class SnamFsm:
         if settled and f_n >= self.th.f_release_n and (curve or not self._past_end):
             m_w = rot @ self._pushed_normal_b(f, f_n)
             cw = self._cn_w
-            ang = math.atan2(cw[0] * m_w[1] - cw[1] * m_w[0], float(cw @ m_w))
+            ang = angle_between(cw, m_w)
             lim = self.NORMAL_RATE_RAD_S * dt
             step = min(max(ang * dt / self.NORMAL_TAU_S, -lim), lim)
             c, s = math.cos(step), math.sin(step)
@@ -1063,7 +1062,7 @@ class SnamFsm:
                 m_w - self._square_w)
         self._square_s += inp.dt_s
         cw, mw = rot @ self.cn_b, self._square_w
-        err = math.atan2(cw[0] * mw[1] - cw[1] * mw[0], float(cw @ mw))
+        err = angle_between(cw, mw)
         if self._square_s >= self.SQUARE_S and abs(err) >= math.radians(self.SQUARE_DEG):
             base = self.yaw_adm.value_unwrapped
             self._square_target = base + angle_diff(inp.yaw_rad + err, wrap_2pi(base))
@@ -1288,8 +1287,7 @@ class SnamFsm:
         if self.continuous:
             # square the body to the held C_n: turn by the angle from its axis to it
             ax = AXES[self.cn]
-            delta = math.atan2(ax[0] * self.cn_b[1] - ax[1] * self.cn_b[0],
-                               float(ax @ self.cn_b))
+            delta = angle_between(ax, self.cn_b)
             self._yaw_target = self._yaw_hold + angle_diff(inp.yaw_rad + delta,
                                                            wrap_2pi(self._yaw_hold))
         else:

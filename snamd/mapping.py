@@ -25,7 +25,7 @@ from typing import NamedTuple, Protocol
 import numpy as np
 
 from .config_schema import MappingConfig
-from .frames import angle_diff, rot_body_to_world
+from .frames import angle_between, angle_diff, rot_body_to_world
 from .geometry import RunningLine
 from .vehicle import VehicleGeometry
 
@@ -280,8 +280,7 @@ class ContactMapper:
         # "went on" and 16 cm of the outline went unmapped.)
         ahead_w = self._lam_w if self.along_face else lam_w
         # the slots' direction family: lambda's turn since the face began, in SLOT_TURN_DEG
-        turn = math.atan2(self._lam_w[0] * lam_w[1] - self._lam_w[1] * lam_w[0],
-                          float(self._lam_w @ lam_w))
+        turn = angle_between(self._lam_w, lam_w)
         self._slot_fam = int(round(math.degrees(turn) / self.SLOT_TURN_DEG))
         for k, (g, p) in enumerate(zip(idx, w, strict=True)):
             lst = self._pending.setdefault(int(g), [])

@@ -113,6 +113,18 @@ def test_wrap_pi_edges():
     assert math.isnan(fr.wrap_pi(-math.inf))
 
 
+@given(st.floats(-math.pi + 1e-6, math.pi - 1e-6), st.floats(-10.0, 10.0),
+       st.floats(0.1, 10.0), st.floats(0.1, 10.0))
+def test_angle_between_is_the_signed_turn_from_one_vector_to_the_other(turn, start, ru, rv):
+    """Counter-clockwise positive, whatever the lengths: rotating u by the result points
+    it along v."""
+    u = ru * np.array([math.cos(start), math.sin(start)])
+    v = rv * np.array([math.cos(start + turn), math.sin(start + turn)])
+    assert fr.angle_between(u, v) == pytest.approx(turn, abs=1e-9)
+    assert fr.angle_between(v, u) == pytest.approx(-turn, abs=1e-9)
+    assert fr.angle_between(np.array([1.0, 0.0]), np.array([0.0, 2.0])) == math.pi / 2
+
+
 def test_wrap_arrays_match_scalars():
     xs = np.array([-math.pi, math.pi, TWO_PI, -1e-17, -0.0, 7.0, -7.0, 1e6, np.nan])
     w2 = fr.wrap_2pi(xs)
