@@ -203,6 +203,10 @@ class MissionConfig:
     recover_max_attempts: int = num(3, 0, 100)
     loop_closure_enabled: bool = True
     loop_tolerance_m: float = num(0.12, 0.01, 5.0)
+    loop_start_path_m: float = num(1.0, 0.0, 100.0, "loop closure: back within "
+                                   "loop_tolerance_m of the path flown in contact over its "
+                                   "first this many metres (0: of the first contact point "
+                                   "alone)")
     loop_min_travel_m: float = num(2.0, 0.1, 1000.0)
     loop_min_extent_m: float = num(0.5, 0.0, 1000.0, "loop closure also needs the vehicle to "
                                    "have been this far from the first contact")

@@ -85,8 +85,10 @@ The ``snamd`` profile keeps those states and adds:
   face, or a guard caught in a gap narrower than the vehicle (the face ended under the
   leading guard and something is right ahead of it) -> back away from the last face
   followed a while, slide ``recover_skip_m`` along its lambda (for a gap only: past the
-  trap), explore towards the wall again (at most ``RECOVER_SEARCH_M`` beyond where it was).
-  After ``recover_max_attempts`` failures in a row -> Done (stuck gave up);
+  trap), explore towards the wall again (at most ``RECOVER_SEARCH_M`` beyond where it was);
+  after a search that found no wall, the next one flies straight at the point a guard
+  last touched (``_search_last_touch``: a vertex touched head-on has no face to come back
+  along). After ``recover_max_attempts`` failures in a row -> Done (stuck gave up);
 * a safe end for every give-up (both profiles): when recovery fails, the vehicle does not
   stay where the failure left it (often in free air beyond the wall it lost) but flies
   back, in the Return state, to the last point where it touched a wall, standing off
@@ -95,8 +97,13 @@ The ``snamd`` profile keeps those states and adds:
   looks for a first contact at most ``search_radius_m`` from the start, then returns to the
   start (end reason ``nothing_found``). A Return that touches anything, arrives or runs
   out of its time bound ends the mission at once: no give-up flies on into the unknown;
-* loop closure: back within ``loop_tolerance_m`` of the first contact position after at
-  least ``loop_min_travel_m`` in contact, the path turned by at least
+* loop closure: back within ``loop_tolerance_m`` of the path flown in contact over its
+  first ``loop_start_path_m`` (1 m; the thesis profile 0: of the first contact position
+  alone; a first touch on a vertex head-on is followed by a pivot, the second lap passes
+  that vertex on the pivot's arc 0.14 m from the first contact and went round again; a
+  wall found again after a recovery far off the contact path, or after a chain shorter
+  than ``loop_min_travel_m``, starts the loop again there: ``_restart_loop_if_apart``)
+  after at least ``loop_min_travel_m`` in contact, the path turned by at least
   ``loop_min_turn_deg`` since (a loop turns it by a full turn; snamd/winding.py: a vehicle
   back at its first contact by another way had not), having been at least
   ``loop_min_extent_m`` from it (2 m of pivots and recoveries round the first contact in
@@ -278,12 +285,16 @@ class SnamFsm:
         # the safe point of a give-up: where a wall was last touched, and its normal (world)
         self.last_contact_xy: np.ndarray | None = None
         self.last_contact_cn_w = np.zeros(2)
+        self.last_contact_reach_m = 0.0         # the guards' rim from the centre along it
+        self._recover_aim = False               # the next search flies at the last touch
         self._speed_m_s = 0.0
         self._pending_end: EndReason | None = None
         self._return_len_m = 0.0
         self._return_deadline_s = 0.0
         self.travel_m = 0.0
         self.extent_m = 0.0     # farthest from the first contact, in contact
+        self._contact_path: list[np.ndarray] = []   # in contact, one point per 1 cm
+        self._start_n = 0       # of which the first loop_start_path_m: the loop's reference
         self._closed_at_m: float | None = None   # travel_m when the loop closed (overlap)
         self.winding = PathWinding()             # the path's turn in contact since then
         self.last_xy: np.ndarray | None = None
@@ -525,12 +536,30 @@ class SnamFsm:
             self.good_cn_world = rot @ cn_b
             self.good_lam_world = rot @ (self.lam_b if self.cn else AXES["+Y"])
         self.recover_phase = 1
+        self._recover_aim = event == Event.WALL_NOT_FOUND and self.last_contact_xy is not None
         self._recover_skip_m = self.ms.recover_skip_m if skip else 0.0
         self.recover_target = pos - self.ms.recover_backoff_m * self.good_cn_world
         self.recover_t = t
         events.append(MissionEvent(EventKind.RECOVER_ATTEMPT,
                                    f"recover attempt {self.recover_attempts}: {why}"))
         self._go(event, t, events, why)
+
+    def _search_last_touch(self, t: float, pos: np.ndarray, events: list[MissionEvent]) -> None:
+        """After a search along the last face's normal found nothing: fly straight at the
+        point a guard last touched (the last contact's centre plus the guards' reach along
+        its normal), at most to it. The obstacle is there for sure; the face's normal may
+        not lead back to it: a vertex touched head-on has no face, the normal was the
+        body's axis, and the same search from 0.25 m further back ran past the obstacle
+        twice more before the mission gave up (generated polygons and T blocks, 3 of the
+        last 6 give-ups)."""
+        assert self.last_contact_xy is not None
+        touch = self.last_contact_xy + self.last_contact_reach_m * self.last_contact_cn_w
+        to_touch = touch - pos
+        dist = float(np.linalg.norm(to_touch))
+        direction = to_touch if dist > 1e-6 else self.last_contact_cn_w
+        self._start_exploration(t, pos, direction, events,
+                                "recovered, at the last touch", Event.RECOVERED)
+        self._explore_limit_m = dist
 
     def _give_up(self, reason: EndReason, t: float, events: list[MissionEvent], pos: np.ndarray,
                  why: str) -> None:
@@ -627,6 +656,59 @@ class SnamFsm:
         else:
             self.no_progress_s += dt
 
+    CONTACT_PATH_STEP_M = 0.01
+    LOOP_RESTART_M = 1.0
+
+    def _note_start_path(self, pos: np.ndarray) -> None:
+        """Keep the path in contact (one point per CONTACT_PATH_STEP_M) and how many of its
+        points lie on its first ``loop_start_path_m``: the loop closes on those, not on the
+        first contact point alone."""
+        if not self._contact_path or float(np.linalg.norm(pos - self._contact_path[-1])) \
+                >= self.CONTACT_PATH_STEP_M:
+            self._contact_path.append(pos.copy())
+            if self.travel_m <= self.ms.loop_start_path_m:
+                self._start_n = len(self._contact_path)
+
+    def _back_at_start(self, pos: np.ndarray) -> bool:
+        """Within ``loop_tolerance_m`` of the first contact or of the start path."""
+        tol = self.ms.loop_tolerance_m
+        assert self.first_contact_xy is not None
+        if float(np.linalg.norm(pos - self.first_contact_xy)) < tol:
+            return True
+        return self._start_n > 0 and float(np.min(np.linalg.norm(
+            np.asarray(self._contact_path[:self._start_n]) - pos, axis=1))) < tol
+
+    def _restart_loop_if_apart(self, pos: np.ndarray, events: list[MissionEvent]) -> None:
+        """A contact found again (after a recovery) farther than LOOP_RESTART_M from every
+        point of the path in contact so far starts the loop again there: the chain of
+        contacts was broken, and the loop round the obstacle is the new chain's. A room's
+        first touch at a reflex corner, a failed pivot and three recoveries found its
+        wall 1.6 m on; the vehicle passed its first contact 3 walls later and "closed" a
+        loop with two walls (3.1 m) never touched (68 % of the room). So does any contact
+        found again after less than ``loop_min_travel_m`` in contact: a chain that short
+        is no part of a loop to close on (a pentagon's vertex touched head-on, 1 m of
+        pivots and recoveries, the wall found again 0.77 m on, and the loop closed on the
+        first chain's start with the side between the chains, 0.5 m, never touched). The
+        skip past a trap (recover_skip_m plus the back-off, 0.7 m) on a longer chain stays
+        in it."""
+        if not self._contact_path or self.ms.loop_start_path_m <= 0.0:
+            return
+        short = self.travel_m < self.ms.loop_min_travel_m
+        if not short and float(np.min(np.linalg.norm(np.asarray(self._contact_path) - pos,
+                                                     axis=1))) <= self.LOOP_RESTART_M:
+            return
+        why = f"after {self.travel_m:.2f} m in contact" if short else \
+            f"{self.LOOP_RESTART_M:g} m off the path in contact so far"
+        events.append(MissionEvent(EventKind.CONTACT,
+                                   f"contact found again {why}: the loop starts again at "
+                                   f"({pos[0]:.3f}, {pos[1]:.3f})"))
+        self.first_contact_xy = pos.copy()
+        self.travel_m = 0.0
+        self.extent_m = 0.0
+        self._contact_path = []
+        self._start_n = 0
+        self.winding.reset()
+
     # ------------------------------------------------------------------ step
     def stop(self, t_s: float, reason: EndReason = EndReason.STOPPED) -> list[MissionEvent]:
         """End the mission from outside: hold where the vehicle last was."""
@@ -676,6 +758,7 @@ class SnamFsm:
             if self.first_contact_xy is not None:
                 self.extent_m = max(self.extent_m,
                                     float(np.linalg.norm(pos - self.first_contact_xy)))
+                self._note_start_path(pos)
         self._speed_m_s = 0.0 if self.last_xy is None or dt <= 0.0 else \
             float(np.linalg.norm(pos - self.last_xy)) / dt
         self.last_xy = pos.copy()
@@ -715,7 +798,7 @@ class SnamFsm:
                 and self.extent_m >= self.ms.loop_min_extent_m
                 and abs(self.winding.total_rad) >= math.radians(self.ms.loop_min_turn_deg)
                 and self._closed_at_m is None
-                and np.linalg.norm(pos - self.first_contact_xy) < self.ms.loop_tolerance_m):
+                and self._back_at_start(pos)):
             self._closed_at_m = self.travel_m
         if self._closed_at_m is not None and self.state != State.DONE and (
                 self.travel_m >= self._closed_at_m + self.ms.loop_overlap_m
@@ -754,6 +837,8 @@ class SnamFsm:
                 self.first_contact_xy = pos.copy()
                 events.append(MissionEvent(EventKind.CONTACT,
                                        f"first contact at ({pos[0]:.3f}, {pos[1]:.3f})"))
+            else:
+                self._restart_loop_if_apart(pos, events)
             self._start_traversal(inp.t_s, cn, events, "force above f_0", Event.CONTACT,
                                   -f)
             self._bumpless(pos, rot)
@@ -898,6 +983,8 @@ class SnamFsm:
                 inp.guard_contact is None or bool(np.any(inp.guard_contact))):
             self.last_contact_xy = pos.copy()
             self.last_contact_cn_w = rot @ self.cn_b
+            self.last_contact_reach_m = float(np.max(
+                self.geom.guard_centres_body_m() @ self.cn_b)) + self.geom.guard_radius_m
         settled = inp.t_s - self.t_state >= th.contact_settle_s
         if not self.thesis_turning and not self.continuous:
             self._square_check(inp, f, f_n, pos, rot)
@@ -965,8 +1052,16 @@ class SnamFsm:
             # (past the face's end the leading guard is out beyond the edge: a touch of it
             # then is not the face - PX4 over HIL: one tick of it as the trailing guard let
             # go put the pivot 0.28 m out in free air and the turn found no face)
+            # (nor, on a face followed a while with the edge at the trailing guard, is a touch
+            # pushing it from anywhere but the face's side: beyond a convex vertex, the
+            # trailing guard still at the edge, the leading one swung round onto the next
+            # face; taken for the face's edge, the pivot went round a point 0.26 m out along
+            # the old face, 0.26 m off the next one, and turned 210 deg in free air)
             lead_touch = gc is not None and bool(gc[lead]) and not self._past_end and \
-                not ringing
+                not ringing and not (
+                    self._edge_guard == trail and self._face_followed(pos)
+                    and inp.guard_normal_body is not None
+                    and not self._pushed_by_face(inp, lead))
             if trail_touch or lead_touch:
                 # the edge is where the last guard to touch (the trailing one, normally)
                 # leaves the face
@@ -1536,6 +1631,9 @@ class SnamFsm:
         elif self.recover_phase == 2 and (near or timeout):
             self.contact_adm.reset()
             self.cn = None
+            if self._recover_aim:
+                self._search_last_touch(inp.t_s, pos, events)
+                return
             self._start_exploration(inp.t_s, pos, cn_w, events, "recovered, back to the wall",
                                     Event.RECOVERED)
             # the wall should be about where it was: searching much further is pointless

@@ -87,7 +87,8 @@ TRANSITIONS: tuple[Transition, ...] = (
     Transition(S.EXPLORATION, E.WALL_NOT_FOUND, S.RECOVER, "snamd",
                "after a recovery, no wall within the search margin of where it was"),
     Transition(S.RECOVER, E.RECOVERED, S.EXPLORATION, "snamd",
-               "backed off (and slid past a trap): explore towards the wall again"),
+               "backed off (and slid past a trap): explore towards the wall again, or "
+               "after a search that found none straight at the last touch"),
     *(Transition(s, E.GIVE_UP, S.RETURN, "snamd",
                  "recover_max_attempts failed, or nothing within search_radius: fly back "
                  "to the last contact (or the start), give_up_action return")

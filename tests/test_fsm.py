@@ -505,11 +505,11 @@ def trail_to_the_end(d: Drive) -> np.ndarray:
     return edge
 
 
-def run_to_pivot(yaw0: float = 0.4):
+def run_to_pivot(yaw0: float = 0.4, **sections):
     """A face followed for 2 s; its end: the leading (front-left) guard leaves, then the
     trailing (front-right) one, where the leading one did. Returns the drive (pivot just
     started) and the trailing guard's rim point at its last touch."""
-    d = Drive("snamd", pos=(1.0, 2.0), yaw=yaw0)
+    d = Drive("snamd", pos=(1.0, 2.0), yaw=yaw0, **sections)
     d.to_traversal(gc=FRONT)
     assert d.fsm._leading_guard() == FL and d.fsm._trailing_guard() == FR
     out = follow_face(d, 2.0)
@@ -1393,6 +1393,7 @@ def test_thesis_stops_by_the_same_loop_closure_rule():
     of contact": the profile's stop rule is snamd's loop-closure test."""
     d, p0, rows = circle_loop("thesis", t_max=12.0)
     tol, min_travel = d.cfg.mission.loop_tolerance_m, d.cfg.mission.loop_min_travel_m
+    assert d.cfg.mission.loop_start_path_m == 0.0       # the initial point alone
     done = [i for i, r in enumerate(rows) if r[2].state == State.DONE]
     assert done
     dist, arc, out = rows[done[0]]
@@ -1737,3 +1738,144 @@ def test_snamd_after_a_concave_corner_a_light_trailing_guard_turns_the_settling_
                      yaw=float(d.out.yaw_sp_rad))
     assert abs(angle_diff(wrap_2pi(d.fsm._yaw_target), yaw0)) == pytest.approx(
         math.radians(SnamFsm.BAL_CONCAVE_MAX_DEG), abs=math.radians(1.0))
+
+
+# --------------------------------------------------------------------------- snamd: loop reference
+
+
+def test_the_loop_closes_on_the_start_path_not_only_the_first_contact():
+    """The loop's reference is the path in contact over its first ``loop_start_path_m``:
+    a first touch on a vertex head-on is followed by a pivot, and the second lap passes
+    that vertex on the pivot's arc, outside the tolerance of the first contact point
+    (generated rectangle: 0.14 m, and the vehicle went round again until it gave up).
+    Here 0.6 m along the wall, then round a pillar that comes back along that leg: closed
+    on it with the start path, never with the first contact point alone (the thesis')."""
+    def run(start_path_m: float):
+        d = Drive("snamd", pos=(2.0, 1.0), yaw=0.0,
+                  mission={"loop_overlap_m": 0.0, "loop_start_path_m": start_path_m})
+        d.to_traversal()
+        p0 = d.fsm.first_contact_xy.copy()
+        outs = [d.step(f=(-1.25, 0.0), pos=p0 + [0.0, 0.006 * k], yaw=0.0)
+                for k in range(1, 101)]
+        p1, r = p0 + [0.0, 0.6], 0.382
+        centre = p1 + [r, 0.0]
+        for k in range(1, int(2 * math.pi * r / (0.3 * DT)) + 20):      # one lap
+            a = math.pi - 0.3 * k * DT / r
+            outs.append(d.step(f=(-1.25, 0.0), pos=centre + r * np.array([math.cos(a),
+                                                                          math.sin(a)]),
+                               yaw=a - math.pi))
+            if outs[-1].state == State.DONE:
+                break
+        return d, p0, p1, outs
+    d, p0, p1, outs = run(1.0)
+    assert outs[-1].state == State.DONE and outs[-1].end_reason == EndReason.LOOP_CLOSED
+    assert np.linalg.norm(d.pos - p0) > 0.25           # far from the first contact ...
+    leg = p0 + np.outer(np.linspace(0.0, 1.0, 101), p1 - p0)
+    assert np.min(np.linalg.norm(leg - d.pos, axis=1)) < d.cfg.mission.loop_tolerance_m
+    d, _, _, outs = run(0.0)
+    assert all(o.state == State.TACTILE_TRAVERSAL for o in outs) and d.fsm._closed_at_m is None
+
+
+def test_a_contact_found_far_off_the_contact_path_starts_the_loop_again():
+    """A recovery that finds a wall farther than LOOP_RESTART_M from every point of the
+    path in contact so far broke the chain of contacts: the loop starts again there (a
+    room once "closed" past its first contact with two walls never touched). Found within
+    it (a skip past a trap), the loop's reference stands - unless the chain so far is
+    shorter than ``loop_min_travel_m``: no part of a loop to close on (here 0.3 m: with
+    the default 2 m it restarts as well)."""
+    for jump_m, min_travel, restarts in ((1.5, 0.2, True), (0.6, 0.2, False),
+                                         (0.6, 2.0, True)):
+        d, _, _ = run_to_pivot(0.4, mission={"loop_min_travel_m": min_travel})
+        p_first = d.fsm.first_contact_xy.copy()
+        d.track()
+        while d.out.state != State.EXPLORATION:
+            d.step()
+            d.track()
+            assert d.k < 5000
+        assert d.out.state == State.EXPLORATION
+        travel = d.fsm.travel_m
+        assert travel > 0.2 and d.fsm._contact_path
+        far = d.fsm._contact_path[-1] + jump_m * (d.rot @ AXES["-X"])
+        assert float(np.min(np.linalg.norm(np.asarray(d.fsm._contact_path) - far,
+                                           axis=1))) == pytest.approx(jump_m, abs=0.05)
+        out = d.step(f=(-2.0, 0.0), pos=far)
+        assert out.state == State.TACTILE_TRAVERSAL
+        said = any("the loop starts again" in e for e in out.events)
+        if restarts:
+            assert said
+            np.testing.assert_array_equal(d.fsm.first_contact_xy, far)
+            assert d.fsm.travel_m == 0.0 and d.fsm.winding.total_rad == 0.0
+        else:
+            assert not said
+            np.testing.assert_array_equal(d.fsm.first_contact_xy, p_first)
+            assert d.fsm.travel_m == travel
+
+
+def test_the_leading_guard_on_the_next_face_is_not_the_faces_edge():
+    """Beyond a convex vertex, the trailing guard still at the edge, the leading guard
+    swings round onto the next face, which pushes it along lambda, not from the face's
+    side. Its touch is not the face: the pivot is about the trailing guard's edge (a
+    generated rectangle: taken from the leading guard, the pivot went round a point 0.26 m
+    out along the old face and turned 210 deg in free air). Without the arm model's
+    normals the touch is taken as before (the edge moves to the leading guard)."""
+    trail_only = (False, False, False, True)
+    both = (True, False, False, True)
+    lead_only = (True, False, False, False)
+    on_next = np.array([[0.0, 1.0], [0.0, 0.0], [0.0, 0.0], [-1.0, 0.0]])
+    pivots = {}
+    for normals in (on_next, None):
+        d = Drive("snamd", pos=(1.0, 2.0), yaw=0.4)
+        d.to_traversal(gc=trail_only)
+        follow_face(d, 2.0, gc=trail_only)
+        edge = d.fsm._edge_w.copy()
+        assert d.fsm._edge_guard == FR
+        for _ in range(5):
+            d.step(f=(-1.0, 0.4), gc=both, normals=normals, pos=d.move([0, 0.001]))
+        for _ in range(20):
+            out = d.step(f=(0.0, 0.4), gc=lead_only,
+                         normals=None if normals is None else on_next * [[1], [0], [0], [0]],
+                         pos=d.move([0, 0.001]))
+            if out.state == State.TACTILE_TURNING:
+                break
+        assert out.state == State.TACTILE_TURNING
+        pivots[normals is None] = (d.fsm._pivot_w.copy(), edge)
+    pivot, edge = pivots[False]
+    np.testing.assert_allclose(pivot, edge, atol=0.005)
+    pivot_rigid, edge_rigid = pivots[True]
+    assert np.linalg.norm(pivot_rigid - edge_rigid) > 0.05
+
+
+def test_a_search_that_found_no_wall_is_followed_by_one_at_the_last_touch():
+    """After a recovery's search along the last face's normal ran out (no wall where it
+    was), the next search flies straight at the point a guard last touched: the last
+    contact's centre plus the guards' reach along its normal, at most that far. The same
+    search along the normal from 0.25 m further back cannot find what the first missed (a
+    vertex touched head-on, 3 of 6 give-ups in the world suite)."""
+    d, _, _ = run_to_pivot(0.4)
+    last_xy, last_cn = d.fsm.last_contact_xy.copy(), d.fsm.last_contact_cn_w.copy()
+    c = d.geom.guard_centres_body_m()
+    reach = float(np.max(c @ AXES["+X"])) + d.geom.guard_radius_m
+    assert d.fsm.last_contact_reach_m == pytest.approx(reach)
+    touch = last_xy + reach * last_cn
+    d.track()
+    searches = []
+    while len(searches) < 2:
+        prev = d.out.state
+        d.step()
+        d.track()
+        if d.out.state == State.EXPLORATION and prev == State.RECOVER:
+            searches.append((d.out.events[-1], d.pos.copy(), d.fsm.line_dir.copy(),
+                             d.fsm._explore_limit_m))
+        assert d.k < 20000 and d.out.state != State.DONE
+    (why1, _, dir1, _), (why2, p2, dir2, limit2) = searches
+    assert "recovered, back to the wall" in why1
+    assert "recovered, at the last touch" in why2
+    to_touch = touch - p2
+    np.testing.assert_allclose(dir2, to_touch / np.linalg.norm(to_touch), atol=1e-9)
+    assert limit2 == pytest.approx(float(np.linalg.norm(to_touch)))
+    assert float(dir1 @ dir2) < 0.999                 # not the first search's line again
+    # flown to the limit without a touch: no wall there either, the next recovery
+    while d.out.state == State.EXPLORATION:
+        d.step()
+        d.track()
+    assert d.out.state in (State.RECOVER, State.RETURN)

@@ -21,6 +21,7 @@ mission:
   # terminated" (ch. 4.5; the thesis stopped it by hand): the same loop-closure test as
   # snamd, back within loop_tolerance_m of the first contact after loop_min_travel_m
   loop_closure_enabled: true
+  loop_start_path_m: 0.0             # the first contact point alone
   loop_overlap_m: 0.0                # and ended there (snamd goes on 0.5 m, mapping the
   #                                    first face, touched before the mapping settled)
   loop_min_turn_deg: 0.0             # "reaching back" is all the thesis asks (snamd also
