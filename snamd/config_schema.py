@@ -85,9 +85,12 @@ class ThresholdsConfig:
     d_step_m: float = num(0.25, 0.01, 2.0, "frontier distance")
     f_des_n: float = num(1.25, 0.0, 50.0, "force held on the obstacle")
     # Table 1's f_map is 1.51 N, above the 1.25 N held in contact, so the thesis only starts
-    # mapping on force overshoots (profile thesis keeps it). snamd maps a contact held at
-    # f_des: 1.0 N, with the ContactMapper's per-guard threshold against noise.
-    f_map_n: float = num(1.0, 0.0, 50.0, "mapping starts above")
+    # mapping on force overshoots (profile thesis keeps it). snamd maps a contact held
+    # lighter than f_des: 0.5 N, just above f_release, with the ContactMapper's per-guard
+    # threshold (each guard's own arm force) against noise. At 1.0 N a concave corner's
+    # new wall, its push built up over 1.3 s after the switch, went unmapped for ~0.16 m
+    # next to every corner of a room (world suite: 290 -> 291 of 300, room-0017 94 -> 98 %).
+    f_map_n: float = num(0.5, 0.0, 50.0, "mapping starts above")
     f_map_stop_n: float = num(0.195, 0.0, 50.0, "mapping stops when both components below")
     f_release_n: float = num(0.4, 0.0, 50.0, "contact lost below (hysteresis)")
     # Algorithm 2's text says about 180 deg (profile thesis keeps it). Round a thin wall's

@@ -134,7 +134,10 @@ class Core:
         th = self.cfg.thresholds
         f_mag = float(np.linalg.norm(f_filt))
         was = self.mapping_on
-        if not armed or out.state == State.DONE:
+        # (only in contact: in Exploration the push of accelerating to the explore speed
+        # alone reads 0.2-0.6 N, and the hysteresis flickered "mapping on" and "off" in the
+        # log with nothing to map; the contact that follows is above f_0 > f_map anyway)
+        if not armed or out.state not in IN_CONTACT_STATES:
             self.mapping_on = False
         elif f_mag > th.f_map_n:
             self.mapping_on = True

@@ -37,13 +37,14 @@ def test_thresholds_default_to_table_1_of_the_thesis():
 
 
 def test_snamd_maps_a_contact_held_at_f_des():
-    """snamd's one departure from Table 1: f_map = 1.0 N. Table 1's 1.51 N lies above the
+    """snamd's one departure from Table 1: f_map = 0.5 N. Table 1's 1.51 N lies above the
     1.25 N held in contact, so a steady contact at f_des would never start mapping (the
-    thesis only maps on force overshoots). 1.0 N is below f_des and above the release
-    threshold and the mapping-stop level, so a held contact maps and a bounce does not."""
+    thesis only maps on force overshoots). 0.5 N is below f_des and above the release
+    threshold and the mapping-stop level, so a contact held, even lightly while the push
+    builds up on a new wall, maps; each guard maps only above its own force gate."""
     th = config_from_dict({}, "snamd").thresholds
-    assert th.f_map_n == 1.0
-    assert config_from_dict({}).thresholds.f_map_n == 1.0        # the default profile
+    assert th.f_map_n == 0.5
+    assert config_from_dict({}).thresholds.f_map_n == 0.5        # the default profile
     assert th.f_map_stop_n < th.f_release_n < th.f_map_n < th.f_des_n < th.f_contact_n
 
 
@@ -54,7 +55,7 @@ def test_table_1_is_shared_by_both_profiles():
                  "d_step_m", "f_des_n"):
         assert getattr(a, name) == getattr(b, name), name
     # delta_map is Table 1's in the thesis profile only (see the test above)
-    assert (a.f_map_n, b.f_map_n) == (1.0, 1.51)
+    assert (a.f_map_n, b.f_map_n) == (0.5, 1.51)
 
 
 def test_vehicle_defaults_are_xplorer():
@@ -212,7 +213,7 @@ def test_yaml_file_overlays_its_profile(tmp_path: Path):
     assert cfg2.profile == "snamd"
     assert cfg2.thresholds.f_des_n == 1.0
     assert cfg2.thresholds.f_release_n == 0.4
-    assert cfg2.thresholds.f_map_n == 1.0                   # snamd's, not the thesis'
+    assert cfg2.thresholds.f_map_n == 0.5                   # snamd's, not the thesis'
     assert cfg2.mapping.mapper == "contact"
 
 

@@ -665,3 +665,21 @@ def test_nothing_is_mapped_while_the_arms_ring_after_a_yaw_snap():
     after = sum(n for t, n in emitted if t >= t_snap + ring_s + DT)
     assert before > 0 and after > 0
     assert during == 0
+
+
+def test_mapping_is_on_only_in_contact_states():
+    """The mapping hysteresis is held only while the state machine is in contact: in
+    Exploration the force estimate's noise and the push of accelerating alone cross a low
+    f_map, and "mapping on" / "off" flickered in the log with nothing to map. Here f_map
+    is set under the estimate's noise: nothing before the first contact, mapping on (and
+    points) after it."""
+    cfg = snamd_cfg(thresholds={"f_map_n": 0.01, "f_map_stop_n": 0.005})
+    _, rows = run(cfg, Script(noise_seed=3, slide=0.1), 4.0)
+    t_trav = first_time(rows, lambda o: o.state == State.TACTILE_TRAVERSAL)
+    assert t_trav is not None
+    before = [o for t, _, o in rows if t < t_trav]
+    assert any(np.linalg.norm(o.wrench.f_filtered_body_n) > 0.01 for o in before)
+    assert not any(e.startswith("mapping") for o in before for e in o.events)
+    after = [e for t, _, o in rows if t >= t_trav for e in o.events]
+    assert "mapping on" in after
+    assert sum(len(o.new_map_points) for t, _, o in rows if t >= t_trav) > 0
