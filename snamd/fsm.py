@@ -285,7 +285,7 @@ class SnamFsm:
         # the safe point of a give-up: where a wall was last touched, and its normal (world)
         self.last_contact_xy: np.ndarray | None = None
         self.last_contact_cn_w = np.zeros(2)
-        self.last_contact_reach_m = 0.0         # the guards' rim from the centre along it
+        self.last_contact_cn_b = np.array([1.0, 0.0])
         self._recover_aim = False               # the next search flies at the last touch
         self._speed_m_s = 0.0
         self._pending_end: EndReason | None = None
@@ -294,7 +294,7 @@ class SnamFsm:
         self.travel_m = 0.0
         self.extent_m = 0.0     # farthest from the first contact, in contact
         self._contact_path: list[np.ndarray] = []   # in contact, one point per 1 cm
-        self._start_n = 0       # of which the first loop_start_path_m: the loop's reference
+        self._start_path = np.zeros((0, 2))   # its first loop_start_path_m: the loop's reference
         self._closed_at_m: float | None = None   # travel_m when the loop closed (overlap)
         self.winding = PathWinding()             # the path's turn in contact since then
         self.last_xy: np.ndarray | None = None
@@ -544,6 +544,13 @@ class SnamFsm:
                                    f"recover attempt {self.recover_attempts}: {why}"))
         self._go(event, t, events, why)
 
+    @property
+    def last_contact_reach_m(self) -> float:
+        """The guards' rim from the centre along the last contact's normal (rest geometry):
+        the last touch lies that far from ``last_contact_xy``."""
+        return float(np.max(self.geom.guard_centres_body_m() @ self.last_contact_cn_b)) \
+            + self.geom.guard_radius_m
+
     def _search_last_touch(self, t: float, pos: np.ndarray, events: list[MissionEvent]) -> None:
         """After a search along the last face's normal found nothing: fly straight at the
         point a guard last touched (the last contact's centre plus the guards' reach along
@@ -659,15 +666,15 @@ class SnamFsm:
     CONTACT_PATH_STEP_M = 0.01
     LOOP_RESTART_M = 1.0
 
-    def _note_start_path(self, pos: np.ndarray) -> None:
-        """Keep the path in contact (one point per CONTACT_PATH_STEP_M) and how many of its
-        points lie on its first ``loop_start_path_m``: the loop closes on those, not on the
-        first contact point alone."""
+    def _note_contact_path(self, pos: np.ndarray) -> None:
+        """Keep the path in contact (one point per CONTACT_PATH_STEP_M) and, as an array,
+        its first ``loop_start_path_m``: the loop closes on those points, not on the first
+        contact point alone."""
         if not self._contact_path or float(np.linalg.norm(pos - self._contact_path[-1])) \
                 >= self.CONTACT_PATH_STEP_M:
             self._contact_path.append(pos.copy())
             if self.travel_m <= self.ms.loop_start_path_m:
-                self._start_n = len(self._contact_path)
+                self._start_path = np.asarray(self._contact_path)
 
     def _back_at_start(self, pos: np.ndarray) -> bool:
         """Within ``loop_tolerance_m`` of the first contact or of the start path."""
@@ -675,8 +682,8 @@ class SnamFsm:
         assert self.first_contact_xy is not None
         if float(np.linalg.norm(pos - self.first_contact_xy)) < tol:
             return True
-        return self._start_n > 0 and float(np.min(np.linalg.norm(
-            np.asarray(self._contact_path[:self._start_n]) - pos, axis=1))) < tol
+        return len(self._start_path) > 0 and float(np.min(np.linalg.norm(
+            self._start_path - pos, axis=1))) < tol
 
     def _restart_loop_if_apart(self, pos: np.ndarray, events: list[MissionEvent]) -> None:
         """A contact found again (after a recovery) farther than LOOP_RESTART_M from every
@@ -706,7 +713,7 @@ class SnamFsm:
         self.travel_m = 0.0
         self.extent_m = 0.0
         self._contact_path = []
-        self._start_n = 0
+        self._start_path = np.zeros((0, 2))
         self.winding.reset()
 
     # ------------------------------------------------------------------ step
@@ -758,7 +765,7 @@ class SnamFsm:
             if self.first_contact_xy is not None:
                 self.extent_m = max(self.extent_m,
                                     float(np.linalg.norm(pos - self.first_contact_xy)))
-                self._note_start_path(pos)
+                self._note_contact_path(pos)
         self._speed_m_s = 0.0 if self.last_xy is None or dt <= 0.0 else \
             float(np.linalg.norm(pos - self.last_xy)) / dt
         self.last_xy = pos.copy()
@@ -983,8 +990,7 @@ class SnamFsm:
                 inp.guard_contact is None or bool(np.any(inp.guard_contact))):
             self.last_contact_xy = pos.copy()
             self.last_contact_cn_w = rot @ self.cn_b
-            self.last_contact_reach_m = float(np.max(
-                self.geom.guard_centres_body_m() @ self.cn_b)) + self.geom.guard_radius_m
+            self.last_contact_cn_b = self.cn_b.copy()
         settled = inp.t_s - self.t_state >= th.contact_settle_s
         if not self.thesis_turning and not self.continuous:
             self._square_check(inp, f, f_n, pos, rot)
