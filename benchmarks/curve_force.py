@@ -62,6 +62,22 @@ def held_force(traj_csv: Path, f_des_n: float) -> dict[str, float]:
             else float("nan")}
 
 
+def fly_pillar(radius_m: float, seed: int, cfg, max_time_s: float = 120.0) -> dict:
+    """Fly the pillar once; the held force (:func:`held_force`) and the end reason."""
+    from sim_bridge.mission import run_sim
+    from sim_bridge.worlds import world_from_dict
+
+    world = world_from_dict({"name": f"pillar_r{radius_m:g}", "start": [0.0, 0.0, 0.0],
+                             "obstacles": [{"name": "pillar", "circle": {
+                                 "center": [0.7 + radius_m, 0.0], "radius": radius_m}}]})
+    with tempfile.TemporaryDirectory(prefix="curve_force_") as tmp:
+        res = run_sim(world, cfg, tmp, seed=seed, max_time_s=max_time_s,
+                      write_png=False, record=False)
+        h = held_force(Path(tmp) / "trajectory.csv", cfg.thresholds.f_des_n)
+    h["end_reason"] = res.metrics["end_reason"]
+    return h
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--radius", type=float, default=0.5, help="pillar radius, m")
@@ -71,25 +87,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-time", type=float, default=120.0)
     args = ap.parse_args(argv)
 
-    from sim_bridge.mission import run_sim
-    from sim_bridge.worlds import world_from_dict
     from snamd.config import load_config
 
     cfg = load_config(args.config, args.profile)
-    world = world_from_dict({"name": f"pillar_r{args.radius:g}", "start": [0.0, 0.0, 0.0],
-                             "obstacles": [{"name": "pillar", "circle": {
-                                 "center": [0.7 + args.radius, 0.0],
-                                 "radius": args.radius}}]})
-    f_des = cfg.thresholds.f_des_n
     print(f"pillar r = {args.radius:g} m, profile {args.profile}"
-          f"{', config ' + args.config if args.config else ''}; f_des {f_des:g} N, "
-          f"target RMS error <= {TARGET_RMS_N:g} N")
+          f"{', config ' + args.config if args.config else ''}; f_des {cfg.thresholds.f_des_n:g}"
+          f" N, target RMS error <= {TARGET_RMS_N:g} N")
     for seed in args.seeds:
-        with tempfile.TemporaryDirectory(prefix="curve_force_") as tmp:
-            res = run_sim(world, cfg, tmp, seed=seed, max_time_s=args.max_time,
-                          write_png=False, record=False)
-            h = held_force(Path(tmp) / "trajectory.csv", f_des)
-        print(f"  seed {seed}: {res.metrics['end_reason']:12s} "
+        h = fly_pillar(args.radius, seed, cfg, args.max_time)
+        print(f"  seed {seed}: {h['end_reason']:12s} "
               f"traversal {100 * h['traversal_share']:4.1f} % of the flight, "
               f"{int(h['ticks'])} settled ticks: mean {h['mean_n']:.3f} N, "
               f"RMS error {h['rms_err_n']:.3f} N")

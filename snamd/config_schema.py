@@ -149,6 +149,9 @@ class ControlConfig:
     contact_adm_k: float = num(2.0, 0.0, 1000.0, "eq 3.9 K")
     contact_adm_max_m: float = num(0.25, 0.0, 1.0, "clamp of the admittance offset")
     force_feedforward: bool = True   # f_des as PX4 acceleration feed-forward (thesis: no)
+    # axis normal, with arm sensors: the held yaw turns with a curved wall, keeping both
+    # guards on it (snamd/fsm.py, _follow_curve); thesis: no (its traversal yaw is compliant)
+    follow_curves: bool = True
     advance: str = choice("carrot", ("carrot", "frontier"),
                           "frontier = thesis: setpoint d_step ahead; carrot = moves at a speed")
     turning_mode: str = choice("round", ("round", "hold"),

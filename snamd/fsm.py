@@ -61,6 +61,12 @@ The ``snamd`` profile keeps those states and adds:
   guard's moment does not spin the vehicle; and turned by up to ``BAL_MAX_DEG`` to load a
   trailing guard the leading one leaves light (``_balance_guards``; after a concave corner
   up to ``BAL_CONCAVE_MAX_DEG``, from the switch on);
+* curves followed in Traversal (axis normal, ``_follow_curve``): per metre slid, the held
+  yaw turns towards the lighter of the two guards on the wall, by the guards' imbalance and
+  by a curvature learnt from it, so on a curve the body's C_n axis stays through the centre
+  of curvature, both guards stay loaded and the force is held (a pillar is circled in one
+  traversal, not as a polygon of short faces and pivots); each ``FACE_TURN_DEG`` of that
+  turn starts a new face for the mapper, as the continuous normal does;
 * squaring (axis normal): a face touched far off its C_n axis (a vertex head-on, a wall
   41 deg off the heading, an obtuse concave corner's new wall) is measured by the push's
   direction; more than ``SQUARE_DEG`` off, the vehicle stops, turns its body square to it
@@ -121,7 +127,7 @@ Facts from the thesis lab's code that the thesis leaves out, and what is done wi
   release hysteresis (``f_release_n`` 0.4 N for ``contact_lost_s``) the lab lacked;
 * mapping starts above f_map = 1.51 N, stops when both components fall below 0.195 N: the
   stop rule is used by both profiles; the thesis profile keeps 1.51 N, snamd starts at
-  1.0 N (a contact held at 1.25 N must map; 1.51 N only maps on overshoots), and its
+  0.5 N (a contact held at 1.25 N must map; 1.51 N only maps on overshoots), and its
   ContactMapper gates each guard at 0.35 N against IMU noise;
 * Tactile Turning entered on the filtered yaw rate crossing 0.4 rad/s, one sign only: the
   thesis profile tests both signs (|psi_dot|); snamd does not wait for the spin at all;
@@ -1102,7 +1108,7 @@ class SnamFsm:
                                         Event.CONTACT_LOST)
                 return
         if self._face_start_xy is None:
-            self._face_start_xy = pos.copy()
+            self._face_start_xy, self._face_far_m = pos.copy(), 0.0
         elif self._face_frame is not None and not self._past_end and self._face_followed(pos):
             # a face followed this far is one to come back to after a recovery
             self.good_cn_world, self.good_lam_world = self._face_frame
@@ -1143,9 +1149,8 @@ class SnamFsm:
         the face's first ``SQUARE_WITHIN_M``, the vehicle stops, turns the body by that angle
         and starts the face again, once per face.
         """
-        if self._square_sp is not None or self._squared_face or self._past_end or (
-                self._face_start_xy is not None and float(np.linalg.norm(
-                    pos - self._face_start_xy)) >= self.SQUARE_WITHIN_M):
+        if self._square_sp is not None or self._squared_face or self._past_end or \
+                self._face_reach_m(pos) >= self.SQUARE_WITHIN_M:
             return
         gc, gn = inp.guard_contact, inp.guard_normal_body
         one_face = gc is not None and gn is not None and bool(np.any(gc)) and all(
@@ -1197,8 +1202,19 @@ class SnamFsm:
 
     def _face_followed(self, pos: np.ndarray) -> bool:
         """The current face has been followed at least ``GOOD_FACE_M``."""
-        return self._face_start_xy is not None and \
-            float(np.linalg.norm(pos - self._face_start_xy)) >= self.GOOD_FACE_M
+        return self._face_reach_m(pos) >= self.GOOD_FACE_M
+
+    def _face_reach_m(self, pos: np.ndarray) -> float:
+        """The farthest the vehicle has been from where the current face began.
+
+        The farthest, not the distance now: a curve followed round comes back to where
+        it began (a pillar, one lap: 0.3 m from the face's start after 4.4 m of it, the
+        face's first 0.4 m again, so it was squared to: a 56 deg turn off the pillar)."""
+        if self._face_start_xy is None:
+            return 0.0
+        self._face_far_m = max(self._face_far_m,
+                               float(np.linalg.norm(pos - self._face_start_xy)))
+        return self._face_far_m
 
     def _reset_traversal(self, t: float) -> None:
         self.face_id = getattr(self, "face_id", -1) + 1
@@ -1222,6 +1238,7 @@ class SnamFsm:
         self._hit_s = None
         self._guard_ahead_s, self._ahead_on_face = 0.0, False
         self._face_start_xy: np.ndarray | None = None
+        self._face_far_m = 0.0
         self._square_w = np.zeros(2)
         self._square_s = 0.0
         self._square_sp: float | None = None
@@ -1229,6 +1246,10 @@ class SnamFsm:
         self._squared_face = False
         self._concave_face = False
         self._bal_rad = 0.0
+        self._curve_k = 0.0
+        self._curve_pos: np.ndarray | None = None
+        self._curve_turn_rad = 0.0
+        self._curve_face_rad = 0.0
         self.t_state = t
 
     def _guard_centre_w(self, pos: np.ndarray, rot: np.ndarray, guard: int,
@@ -1418,6 +1439,28 @@ class SnamFsm:
             elif in_contact and not self._past_end:    # past the end the path says nothing
                 self._path.append((float(pos @ lam_w), float(pos @ cn_w)))
             self._yaw_target += self._balance_guards(inp)
+            curve = self._follow_curve(inp, pos) if self.ctl.follow_curves else 0.0
+            if curve:
+                # the curve's turn is made at once (not at ALIGN_RATE: a pillar of
+                # r = 0.25 m asks 0.27 rad/s), and the path's slope then measures the curve
+                # the turn follows, not a misaligned wall: its span starts again; nor is
+                # the face line fitted through centres taken at other yaws then the wall's
+                # direction (a chord, behind the turn: it would undo half of it)
+                self._yaw_target += curve
+                self._yaw_hold += curve
+                self._curve_turn_rad += curve
+                if abs(self._curve_turn_rad) > math.radians(self.ALIGN_DEADBAND_DEG):
+                    self._path, self._curve_turn_rad = [], 0.0
+                    self._fit_aligned = True
+                # every FACE_TURN_DEG of the curve starts a new face, as the continuous
+                # normal does: the mapper's straight filter judges a face by a line fitted
+                # to all of it (a circle of r = 1.06 m followed as one face: 2.3 m of it
+                # dropped as off the line), and the edge's face line is the face's own
+                self._curve_face_rad += curve
+                if abs(self._curve_face_rad) >= math.radians(self.FACE_TURN_DEG):
+                    self.face_id += 1
+                    self._curve_face_rad = 0.0
+                    self._face_frame, self._face_n, self._face_fit = None, None, None
         if len(self._path) >= self.ALIGN_MIN_SAMPLES:
             sv = np.asarray(self._path)
             span = sv[:, 0].max() - sv[:, 0].min()
@@ -1485,6 +1528,47 @@ class SnamFsm:
         self._bal_rad += sign * step
         return sign * step
 
+    def _follow_curve(self, inp: FsmInput, pos: np.ndarray) -> float:
+        """Axis mode: turn the held yaw with a curved wall, keeping both guards on it.
+
+        On a face the two guards on the C_n side share the push; on a convex curve the
+        surface falls away ahead of the body, the leading guard unloads, and with the yaw
+        held it lifts after ~0.25 m (a pillar of r = 0.5 m): read as a face's end, the
+        vehicle pivoted every 0.6 rad, 3 s at 0.5 N per pivot, the push falling to 0.5 N
+        before each (``benchmarks/curve_force.py``: mean 0.96 N, RMS error 0.39 N against
+        1.25 N). With the body's C_n axis through the centre of curvature the two guards
+        are loaded alike. So, per metre slid along lambda, the held yaw is turned by
+        ``CURVE_KP`` x the guards' imbalance ``(f_trail - f_lead) / (f_trail + f_lead)``,
+        towards the light guard, plus a curvature learnt by integrating that imbalance
+        over the distance (``CURVE_KI``, clamped to ``CURVE_MAX_RAD_M``): on a circle it
+        becomes the curve's own (1 / the centre's orbit radius) and the imbalance goes to
+        zero; on a face it stays near zero. Per metre, not per second: wedged on a vertex
+        head-on the guards are unequal and the vehicle does not move; turning by time
+        spun it 35 deg there. Only while both guards touch, and not past the face's end:
+        a face's end lifts the leading guard within a few centimetres, too soon for the
+        integral to turn the body a degree, and then the end is the pivot's (reset with
+        the face). Returns the turn to make this tick [rad]."""
+        prev, self._curve_pos = self._curve_pos, pos.copy()
+        gf, gc = inp.guard_f_body_n, inp.guard_contact
+        if gf is None or gc is None or self._past_end or inp.arms_ringing or prev is None:
+            return 0.0
+        lead, trail = self._leading_guard(), self._trailing_guard()
+        if not (gc[lead] and gc[trail]):
+            return 0.0
+        ds = max(float((pos - prev) @ (rot_body_to_world(inp.yaw_rad) @ self.lam_b)), 0.0)
+        f_lead = float(np.linalg.norm(gf[lead]))
+        f_trail = float(np.linalg.norm(gf[trail]))
+        e = (f_trail - f_lead) / max(f_trail + f_lead, self.th.f_release_n)
+        lim = self.CURVE_MAX_RAD_M
+        self._curve_k = min(max(self._curve_k + self.CURVE_KI * e * ds, -lim), lim)
+        c = self.geom.guard_centres_body_m()[lead]
+        # a turn by +d moves the leading guard's centre by d * (-c_y, c_x)
+        sign = 1.0 if float(np.array([-c[1], c[0]]) @ self.cn_b) > 0.0 else -1.0
+        return sign * (self.CURVE_KP * e + self._curve_k) * ds
+
+    CURVE_KP = 8.0                 # rad per metre slid, per unit of guard imbalance
+    CURVE_KI = 70.0                # rad per metre slid per metre, per unit of imbalance
+    CURVE_MAX_RAD_M = 3.0          # the learnt curvature's clamp (r ~ 0.25 m)
     BAL_RATIO = 0.3                # a trailing guard lighter than this share of the lead's
     BAL_RATE_DEG_S = 1.0
     BAL_MAX_DEG = 3.0              # the most one face's balancing turns the held yaw

@@ -124,6 +124,7 @@ def test_both_profiles_load_and_differ_exactly_where_documented():
     assert (t.control.contact_adm_m, t.control.contact_adm_d, t.control.contact_adm_k) \
         == (1.0, 24.5, 24.5)
     assert t.control.force_feedforward is False
+    assert t.control.follow_curves is False
     # the thesis never tests for a lost contact (Algorithm 3 leaves Traversal only on a
     # yaw-rate spike), so f_release is not the thesis' to set: the profile leaves it alone
     assert "f_release_n" not in PROFILES["thesis"]["thresholds"]
@@ -142,6 +143,7 @@ def test_both_profiles_load_and_differ_exactly_where_documented():
     assert (s.control.contact_adm_m, s.control.contact_adm_d, s.control.contact_adm_k,
             s.control.contact_adm_max_m) == (0.5, 3.0, 2.0, 0.25)
     assert s.control.force_feedforward is True
+    assert s.control.follow_curves is True
     assert s.thresholds.turn_min_deg == 40.0
     assert s.thresholds.turn_min_deg < s.thresholds.turn_max_deg
     # the thesis' documented differences are all there, and everything that differs is

@@ -95,7 +95,8 @@ class Script:
     exponentially while the guards bend back until the wall's normal force equals
     ``f_push`` (the geometry fixes the bends, the springs the forces, Newton the thrust),
     then optionally slides along +y at ``slide`` (Coulomb ``mu``). With v0 = 0 the vehicle
-    hovers touching the wall and the push simply starts at ``t_contact``."""
+    hovers touching the wall and the push simply starts at ``t_contact``. The heading is
+    the script's, whatever yaw the core asks for."""
 
     yaw: float = 0.3
     pos0: tuple[float, float, float] = (1.0, 2.0, 0.7)
@@ -237,8 +238,10 @@ def test_two_cores_fed_the_same_inputs_agree_bit_for_bit(profile):
     inputs = [script.sample(k * DT) for k in range(300)]
     a, b = Core(cfg), Core(cfg)
     n_points = 0
+    states = set()
     for k, (od, arms) in enumerate(inputs):
         oa, ob = a.step(k * DT, od, arms), b.step(k * DT, od, arms)
+        states.add(oa.state)
         assert oa.setpoint == ob.setpoint and oa.state == ob.state
         assert oa.wrench == ob.wrench
         assert oa.events == ob.events and oa.end_reason == ob.end_reason
@@ -249,7 +252,7 @@ def test_two_cores_fed_the_same_inputs_agree_bit_for_bit(profile):
         assert oa.new_map_points.tobytes() == ob.new_map_points.tobytes()
         n_points += len(oa.new_map_points)
     assert n_points > 0                       # the comparison covered mapping
-    assert a.state == State.TACTILE_TRAVERSAL
+    assert State.TACTILE_TRAVERSAL in states  # ... and the state machine in contact
 
 
 # --------------------------------------------------------------------------- scripted flight
@@ -258,7 +261,10 @@ def test_two_cores_fed_the_same_inputs_agree_bit_for_bit(profile):
 @pytest.mark.parametrize("mu", [0.0, 0.2])
 def test_scripted_flight_explore_contact_traverse_and_map(mu):
     script = Script(slide=0.1, mu=mu)
-    cfg = snamd_cfg()
+    # the script's heading is fixed: a held yaw turned to follow a curve (which the
+    # friction's unequal guard loads would start) is not flown, and its twist would read
+    # as the face's end
+    cfg = snamd_cfg(control={"follow_curves": False})
     core, rows = run(cfg, script, 5.0)
     rot = rot_body_to_world(script.yaw)
     # free flight: Exploration, setpoint ahead along +x body, heading held

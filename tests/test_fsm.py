@@ -1740,6 +1740,85 @@ def test_snamd_after_a_concave_corner_a_light_trailing_guard_turns_the_settling_
         math.radians(SnamFsm.BAL_CONCAVE_MAX_DEG), abs=math.radians(1.0))
 
 
+
+def curve_run(f_lead: float, f_trail: float, seconds: float = 3.0, slide: bool = True,
+              gc=FRONT) -> tuple[Drive, list[FsmOutput]]:
+    """Settled on a wall (C_n = +X, lambda = +Y: front-left leads, front-right trails),
+    sliding along lambda at the traverse speed (or not at all) with the guards' forces as
+    given; the vehicle tracks its yaw setpoint."""
+    yaw0 = 0.4
+    d = Drive("snamd", yaw=yaw0, mission={"stuck_time_s": 600.0})
+    d.to_traversal(gc=FRONT)
+    gf = np.zeros((4, 2))
+    gf[FL], gf[FR] = (-f_lead, 0.0), (-f_trail, 0.0)
+    v = d.cfg.control.traverse_speed_m_s if slide else 0.0
+    outs = []
+    for _ in range(int(round(d.th.contact_settle_s / DT)) + 1):    # compliant: settle
+        d.step(f=(-(f_lead + f_trail) / 2, 0.0), gc=FRONT, normals=FRONT_PUSHED, gf=0.5 * gf
+               * (f_lead + f_trail) / max(f_lead + f_trail, 1e-9))
+    for _ in range(int(round(seconds / DT))):
+        out = d.step(f=(-(f_lead + f_trail), 0.0), gc=gc, normals=FRONT_PUSHED, gf=gf,
+                     pos=d.move([0.0, v * DT]), yaw=float(d.out.yaw_sp_rad))
+        assert out.state == State.TACTILE_TRAVERSAL
+        outs.append(out)
+    return d, outs
+
+
+def test_snamd_a_curve_turns_the_held_yaw_per_metre_towards_the_light_guard():
+    """A convex curve unloads the leading guard: the held yaw turns clockwise (the
+    front-left guard towards the wall on +X) by CURVE_KP x the imbalance plus the learnt
+    curvature per metre slid, the curvature growing by CURVE_KI x the imbalance per metre.
+    Balanced guards (a face) turn nothing; nor does the same imbalance with the vehicle
+    wedged, not sliding (a vertex head-on), nor past the leading guard's loss."""
+    f_lead, f_trail, seconds = 0.45, 0.8, 1.0
+    d, outs = curve_run(f_lead, f_trail, seconds)
+    e = (f_trail - f_lead) / (f_trail + f_lead)
+    s = d.cfg.control.traverse_speed_m_s * seconds
+    k = SnamFsm.CURVE_KI * e * s
+    assert d.fsm._curve_k == pytest.approx(k, rel=0.05)
+    # turned: int_0^s (KP e + KI e x) dx = KP e s + k s / 2, clockwise; the yaw integral
+    # and the path's alignment add nothing (the vehicle is where it is told)
+    turned = angle_diff(wrap_2pi(d.fsm._yaw_target), 0.4)
+    assert turned == pytest.approx(-(SnamFsm.CURVE_KP * e * s + k * s / 2), rel=0.1)
+    assert turned < -math.radians(10)
+    # the same imbalance the other way (the trailing guard light: a concave curve) turns
+    # the other way
+    d2, _ = curve_run(f_trail, f_lead, seconds)
+    assert angle_diff(wrap_2pi(d2.fsm._yaw_target), 0.4) > math.radians(10)
+    for run in (curve_run(0.62, 0.62, seconds), curve_run(f_lead, f_trail, seconds,
+                                                          slide=False)):
+        assert abs(angle_diff(wrap_2pi(run[0].fsm._yaw_target), 0.4)) < 1e-9
+        assert run[0].fsm._curve_k == 0.0
+    # the leading guard off the wall: no curve (a face's end is the pivot's)
+    d3, _ = curve_run(0.0, 1.25, 1.0, gc=(False, False, False, True))
+    assert d3.fsm._curve_k == 0.0
+
+
+def test_snamd_a_curve_is_mapped_as_short_faces():
+    """Every FACE_TURN_DEG the curve turns the body starts a new face (the mapper judges a
+    face's straightness by one line through all of it)."""
+    d, outs = curve_run(0.45, 0.8, 3.0)
+    turned = abs(angle_diff(wrap_2pi(d.fsm._yaw_target), 0.4))
+    faces = len({o.face_id for o in outs})
+    assert turned > math.radians(2 * SnamFsm.FACE_TURN_DEG)
+    assert faces - 1 == int(math.degrees(turned) // SnamFsm.FACE_TURN_DEG)
+
+
+def test_a_face_followed_round_back_near_its_start_is_still_followed_far():
+    """The face's reach is the farthest the vehicle has been from its start, not the
+    distance now: a curve followed round comes back near where the face began (a pillar,
+    one lap), and it is still a face followed a while, not one to square to again."""
+    d = Drive("snamd", yaw=0.0, mission={"stuck_time_s": 600.0})
+    d.to_traversal(gc=FRONT)
+    follow_face(d, 1.0)
+    start = d.fsm._face_start_xy.copy()
+    far = d.move([0.0, 2 * SnamFsm.GOOD_FACE_M])
+    assert d.fsm._face_followed(far)
+    near = start + np.array([0.05, 0.0])
+    assert d.fsm._face_followed(near)
+    assert d.fsm._face_reach_m(near) == pytest.approx(float(np.linalg.norm(far - start)))
+
+
 # --------------------------------------------------------------------------- snamd: loop reference
 
 
