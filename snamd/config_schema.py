@@ -150,8 +150,11 @@ class ControlConfig:
     contact_adm_max_m: float = num(0.25, 0.0, 1.0, "clamp of the admittance offset")
     force_feedforward: bool = True   # f_des as PX4 acceleration feed-forward (thesis: no)
     # axis normal, with arm sensors: the held yaw turns with a curved wall, keeping both
-    # guards on it (snamd/fsm.py, _follow_curve); thesis: no (its traversal yaw is compliant)
-    follow_curves: bool = True
+    # guards on it (snamd/fsm.py, _follow_curve). Opt-in: it holds the force round a curve
+    # (pillar r = 0.5 m: RMS error 0.13 N, was 0.39 N) and the world suite gains (296/300,
+    # was 291), but on the thesis' box 2 seeds of 10 map a corner 2 cm long (area 94.6 %,
+    # 98.7 %) and slot_guard gives up on 1 of 10 (README, "Curves")
+    follow_curves: bool = False
     advance: str = choice("carrot", ("carrot", "frontier"),
                           "frontier = thesis: setpoint d_step ahead; carrot = moves at a speed")
     turning_mode: str = choice("round", ("round", "hold"),

@@ -61,7 +61,8 @@ The ``snamd`` profile keeps those states and adds:
   guard's moment does not spin the vehicle; and turned by up to ``BAL_MAX_DEG`` to load a
   trailing guard the leading one leaves light (``_balance_guards``; after a concave corner
   up to ``BAL_CONCAVE_MAX_DEG``, from the switch on);
-* curves followed in Traversal (axis normal, ``_follow_curve``): per metre slid, the held
+* curves followed in Traversal (axis normal, ``control.follow_curves``, opt-in: it costs
+  the thesis' box and slot worlds, see ``_follow_curve``): per metre slid, the held
   yaw turns towards the lighter of the two guards on the wall, by the guards' imbalance and
   by a curvature learnt from it, so on a curve the body's C_n axis stays through the centre
   of curvature, both guards stay loaded and the force is held (a pillar is circled in one
@@ -1547,7 +1548,14 @@ class SnamFsm:
         spun it 35 deg there. Only while both guards touch, and not past the face's end:
         a face's end lifts the leading guard within a few centimetres, too soon for the
         integral to turn the body a degree, and then the end is the pivot's (reset with
-        the face). Returns the turn to make this tick [rad]."""
+        the face). Opt-in (``control.follow_curves``): lock-step, ten seeds of the thesis'
+        worlds, the leading guard unloading as it rolls over a face's end turned the body
+        a few degrees there; on the box 2 seeds mapped a corner 2 cm long (area accuracy
+        94.6 %, 98.7 %), on slot_guard the slot's faces were less covered (88-91 %, was
+        94 %) and 1 seed gave up. Other gains did no better: 5 rad/m left one box seed at 98.7 %
+        and slot_guard 9/10; without the integral 5 rad/m lost the pillar (RMS error
+        0.38 N) and 8 rad/m still cost slot_guard. Returns the turn to make this tick
+        [rad]."""
         prev, self._curve_pos = self._curve_pos, pos.copy()
         gf, gc = inp.guard_f_body_n, inp.guard_contact
         if gf is None or gc is None or self._past_end or inp.arms_ringing or prev is None:

@@ -143,7 +143,7 @@ def test_both_profiles_load_and_differ_exactly_where_documented():
     assert (s.control.contact_adm_m, s.control.contact_adm_d, s.control.contact_adm_k,
             s.control.contact_adm_max_m) == (0.5, 3.0, 2.0, 0.25)
     assert s.control.force_feedforward is True
-    assert s.control.follow_curves is True
+    assert s.control.follow_curves is False       # opt-in (config_schema.py: why)
     assert s.thresholds.turn_min_deg == 40.0
     assert s.thresholds.turn_min_deg < s.thresholds.turn_max_deg
     # the thesis' documented differences are all there, and everything that differs is

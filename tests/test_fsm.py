@@ -1742,12 +1742,14 @@ def test_snamd_after_a_concave_corner_a_light_trailing_guard_turns_the_settling_
 
 
 def curve_run(f_lead: float, f_trail: float, seconds: float = 3.0, slide: bool = True,
-              gc=FRONT) -> tuple[Drive, list[FsmOutput]]:
+              gc=FRONT, follow: bool = True) -> tuple[Drive, list[FsmOutput]]:
     """Settled on a wall (C_n = +X, lambda = +Y: front-left leads, front-right trails),
     sliding along lambda at the traverse speed (or not at all) with the guards' forces as
-    given; the vehicle tracks its yaw setpoint."""
+    given, curves followed (``control.follow_curves``, opt-in) unless ``follow`` is false;
+    the vehicle tracks its yaw setpoint."""
     yaw0 = 0.4
-    d = Drive("snamd", yaw=yaw0, mission={"stuck_time_s": 600.0})
+    d = Drive("snamd", yaw=yaw0, mission={"stuck_time_s": 600.0},
+              control={"follow_curves": follow})
     d.to_traversal(gc=FRONT)
     gf = np.zeros((4, 2))
     gf[FL], gf[FR] = (-f_lead, 0.0), (-f_trail, 0.0)
@@ -1792,6 +1794,10 @@ def test_snamd_a_curve_turns_the_held_yaw_per_metre_towards_the_light_guard():
     # the leading guard off the wall: no curve (a face's end is the pivot's)
     d3, _ = curve_run(0.0, 1.25, 1.0, gc=(False, False, False, True))
     assert d3.fsm._curve_k == 0.0
+    # and not at all by default (opt-in)
+    d4, _ = curve_run(f_lead, f_trail, seconds, follow=False)
+    assert d4.fsm._curve_k == 0.0
+    assert abs(angle_diff(wrap_2pi(d4.fsm._yaw_target), 0.4)) < math.radians(1.0)
 
 
 def test_snamd_a_curve_is_mapped_as_short_faces():

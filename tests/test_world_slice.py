@@ -17,7 +17,7 @@ import pytest
 
 from benchmarks.curve_force import fly_pillar
 from benchmarks.world_suite import AWAY_M, FlightJob, fly
-from snamd.config import load_config
+from snamd.config import config_from_dict
 
 CONVEX = [("rectangle", 0), ("polygon", 0), ("round", 0), ("round", 1)]
 EVERY = [("rectangle", 0), ("polygon", 0), ("round", 0), ("concave", 0), ("room", 0)]
@@ -59,10 +59,12 @@ def test_every_world_is_mapped_precisely_and_the_flight_ends_beside_it(family, w
 @pytest.mark.parametrize("radius_m", [0.25, 0.5, 1.2])
 def test_a_pillar_is_followed_round_holding_the_contact_force(radius_m):
     """Issue 9: a curved wall followed continuously with the contact force held (1.25 N,
-    RMS error <= 0.3 N on r = 0.5 m; here the issue's smallest and largest radii too). The
-    true force (the simulator's) over Traversal's settled ticks; most of the flight is in
-    Traversal, not in pivots round a polygon of short faces (before: 49 %, 0.39 N)."""
-    h = fly_pillar(radius_m, 0, load_config(None, "snamd"))
+    RMS error <= 0.3 N on r = 0.5 m; here the issue's smallest and largest radii too),
+    with ``control.follow_curves`` (opt-in). The true force (the simulator's) over
+    Traversal's settled ticks; most of the flight is in Traversal, not in pivots round a
+    polygon of short faces (without it: 49 %, 0.39 N)."""
+    h = fly_pillar(radius_m, 0, config_from_dict({"control": {"follow_curves": True}},
+                                                 "snamd"))
     assert h["end_reason"] == "loop_closed", h
     assert h["rms_err_n"] <= 0.3, h
     assert h["traversal_share"] >= 0.65, h

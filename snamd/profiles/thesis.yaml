@@ -15,7 +15,6 @@ control:
   contact_adm_d: 24.5
   contact_adm_k: 24.5
   force_feedforward: false
-  follow_curves: false               # its Traversal yaw is compliant (eq 3.7) throughout
 mission:
   recover_enabled: false             # the thesis has no recovery
   # "Upon reaching back to the initial point of contact the navigation algorithm is
