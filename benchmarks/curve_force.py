@@ -25,19 +25,12 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:   # run as a script from anywhere
-    sys.path.insert(0, str(ROOT))
+for _p in (ROOT, ROOT / "benchmarks"):   # run as a script from anywhere
+    if str(_p) not in sys.path:
+        sys.path.insert(0, str(_p))
 
 SETTLE_S = 1.0
 TARGET_RMS_N = 0.3
-
-
-def seeds_arg(text: str) -> list[int]:
-    """``0-3`` or ``0,2,5``."""
-    if "-" in text:
-        a, b = text.split("-", 1)
-        return list(range(int(a), int(b) + 1))
-    return [int(x) for x in text.split(",") if x]
 
 
 def held_force(traj_csv: Path, f_des_n: float) -> dict[str, float]:
@@ -79,9 +72,11 @@ def fly_pillar(radius_m: float, seed: int, cfg, max_time_s: float = 120.0) -> di
 
 
 def main(argv: list[str] | None = None) -> int:
+    from compare_thesis import parse_seeds
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--radius", type=float, default=0.5, help="pillar radius, m")
-    ap.add_argument("--seeds", type=seeds_arg, default=[0, 1])
+    ap.add_argument("--seeds", type=parse_seeds, default=[0, 1])
     ap.add_argument("--profile", choices=("snamd", "thesis"), default="snamd")
     ap.add_argument("--config", default=None, help="a YAML laid over the profile")
     ap.add_argument("--max-time", type=float, default=120.0)

@@ -1109,7 +1109,7 @@ class SnamFsm:
                                         Event.CONTACT_LOST)
                 return
         if self._face_start_xy is None:
-            self._face_start_xy, self._face_far_m = pos.copy(), 0.0
+            self._face_start_xy = pos.copy()
         elif self._face_frame is not None and not self._past_end and self._face_followed(pos):
             # a face followed this far is one to come back to after a recovery
             self.good_cn_world, self.good_lam_world = self._face_frame
@@ -1520,14 +1520,17 @@ class SnamFsm:
             - abs(self._bal_rad)
         if room <= 0.0:
             return 0.0
-        c = self.geom.guard_centres_body_m()[trail]
-        # a turn by +d moves the trailing guard's centre by d * (-c_y, c_x): towards C_n if
-        # that has a positive component along it
-        sign = 1.0 if float(np.array([-c[1], c[0]]) @ self.cn_b) > 0.0 else -1.0
+        sign = self._turn_towards_wall(trail)
         rate = self.BAL_CONCAVE_RATE_DEG_S if concave else self.BAL_RATE_DEG_S
         step = min(math.radians(rate) * inp.dt_s, room)
         self._bal_rad += sign * step
         return sign * step
+
+    def _turn_towards_wall(self, guard: int) -> float:
+        """The sign of the yaw turn that moves ``guard``'s centre towards C_n: a turn by
+        +d moves it by d * (-c_y, c_x)."""
+        c = self.geom.guard_centres_body_m()[guard]
+        return 1.0 if float(np.array([-c[1], c[0]]) @ self.cn_b) > 0.0 else -1.0
 
     def _follow_curve(self, inp: FsmInput, pos: np.ndarray) -> float:
         """Axis mode: turn the held yaw with a curved wall, keeping both guards on it.
@@ -1569,10 +1572,7 @@ class SnamFsm:
         e = (f_trail - f_lead) / max(f_trail + f_lead, self.th.f_release_n)
         lim = self.CURVE_MAX_RAD_M
         self._curve_k = min(max(self._curve_k + self.CURVE_KI * e * ds, -lim), lim)
-        c = self.geom.guard_centres_body_m()[lead]
-        # a turn by +d moves the leading guard's centre by d * (-c_y, c_x)
-        sign = 1.0 if float(np.array([-c[1], c[0]]) @ self.cn_b) > 0.0 else -1.0
-        return sign * (self.CURVE_KP * e + self._curve_k) * ds
+        return self._turn_towards_wall(lead) * (self.CURVE_KP * e + self._curve_k) * ds
 
     CURVE_KP = 8.0                 # rad per metre slid, per unit of guard imbalance
     CURVE_KI = 70.0                # rad per metre slid per metre, per unit of imbalance

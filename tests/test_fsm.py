@@ -1740,7 +1740,6 @@ def test_snamd_after_a_concave_corner_a_light_trailing_guard_turns_the_settling_
         math.radians(SnamFsm.BAL_CONCAVE_MAX_DEG), abs=math.radians(1.0))
 
 
-
 def curve_run(f_lead: float, f_trail: float, seconds: float = 3.0, slide: bool = True,
               gc=FRONT, follow: bool = True) -> tuple[Drive, list[FsmOutput]]:
     """Settled on a wall (C_n = +X, lambda = +Y: front-left leads, front-right trails),
