@@ -1555,10 +1555,15 @@ class SnamFsm:
         worlds, the leading guard unloading as it rolls over a face's end turned the body
         a few degrees there; on the box 2 seeds mapped a corner 2 cm long (area accuracy
         94.6 %, 98.7 %), on slot_guard the slot's faces were less covered (88-91 %, was
-        94 %) and 1 seed gave up. Other gains did no better: 5 rad/m left one box seed at 98.7 %
-        and slot_guard 9/10; without the integral 5 rad/m lost the pillar (RMS error
-        0.38 N) and 8 rad/m still cost slot_guard. Returns the turn to make this tick
-        [rad]."""
+        94 %) and 1 seed gave up. Other gains did no better: 5 rad/m left one box seed at
+        98.7 % and slot_guard 9/10; without the integral 5 rad/m lost the pillar (RMS error
+        0.38 N) and 8 rad/m still cost slot_guard. Nor did holding each turn back 2 cm of
+        slide and dropping those pending (and what they taught the curvature) when the end
+        is read: box 10/10 at 99.07-99.36 %, slot_guard 10/10 (faces 90-95 % covered),
+        the pillars as before, but the world suite fell from 296 to 289/300 (7 lost,
+        4 of them concave); 4 cm and more of delay lost the pillar (0.36-0.39 N), the loop
+        has no slack; turning back the last 8-12 cm of turns at the end left slot_guard
+        worse. Returns the turn to make this tick [rad]."""
         prev, self._curve_pos = self._curve_pos, pos.copy()
         gf, gc = inp.guard_f_body_n, inp.guard_contact
         if gf is None or gc is None or self._past_end or inp.arms_ringing or prev is None:
